@@ -54,15 +54,17 @@ def start_state(robot: FiveBar, scenario: ScenarioConfig, trajectory: JointTraje
 
 
 def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario: ScenarioConfig,
-             controller_name: str, progress=None, on_cycle=None) -> SimulationRun:
-    """Run one scenario; `progress(fraction)` is called now and then, `on_cycle(k, step)` every cycle."""
+             controller_name: str, progress=None, on_cycle=None, compiled: bool | None = None) -> SimulationRun:
+    """Run one scenario; `progress(fraction)` is called now and then, `on_cycle(k, step)` every cycle.
+
+    `compiled`: the plant's integrator in numba (`Plant`'s default: when installed) or pure Python."""
     robot = FiveBar(robot_config.robot)
     motors, dt = robot_config.motors, scenario.dt_s
     path = Path(scenario.path)
     check_workspace(robot, path, scenario.singularity_margin, scenario.duration_s)
     trajectory = joint_trajectory(robot, path, dt)
     plant = Plant(robot, scenario.plant, dt, motors.peak_torque_nm, motors.encoder_counts_per_rev,
-                  *start_state(robot, scenario, trajectory))
+                  *start_state(robot, scenario, trajectory), compiled=compiled)
     controller = build_controller(controller_name, robot, controllers, dt)
     step = ControlStep(robot, controller, trajectory, dt, controllers.estimator.velocity_bandwidth_hz,
                        motors.torque_limit_nm)

@@ -185,9 +185,11 @@ class SampledTrajectory:
     def __init__(self, trajectory: JointTrajectory, dt: float, ramp_cycles: int, period_cycles: int):
         self.trajectory, self.path, self.dt = trajectory, trajectory.path, dt
         self.ramp_cycles, self.period_cycles = ramp_cycles, period_cycles
-        ref = JointReference()
-        self.table = [tuple(getattr(trajectory.reference(k * dt, ref), name) for name in JointReference.__slots__)
-                      for k in range(ramp_cycles + period_cycles)]
+        ref, names = JointReference(), JointReference.__slots__
+        self.table = []
+        for k in range(ramp_cycles + period_cycles):
+            trajectory.reference(k * dt, ref)
+            self.table.append(tuple(getattr(ref, name) for name in names))
 
     def reference(self, t, out: JointReference) -> JointReference:
         k = round(t / self.dt)

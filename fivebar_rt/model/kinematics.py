@@ -10,7 +10,15 @@ from typing import NamedTuple
 
 
 class KinematicsError(ValueError):
-    """A pose the linkage cannot reach (or cannot assemble)."""
+    """A pose the linkage cannot reach (or cannot assemble).
+
+    Raised as `KinematicsError(template, *numbers)` and formatted by str():
+    compiled callers (numba, `fivebar_rt.sim.compiled`) can raise it with
+    runtime values but cannot format floats themselves.
+    """
+
+    def __str__(self):
+        return self.args[0].format(*self.args[1:]) if len(self.args) > 1 else super().__str__()
 
 
 class Geometry(NamedTuple):
@@ -31,7 +39,7 @@ def passive_joint(ax, ay, bx, by, la, lb, side):
     a = (la * la - lb * lb + d2) / (2.0 * d)
     h2 = la * la - a * a
     if h2 < 0.0:
-        raise KinematicsError(f"circles of radius {la:g} and {lb:g} at distance {d:g} m do not meet")
+        raise KinematicsError("circles of radius {:g} and {:g} at distance {:g} m do not meet", la, lb, d)
     h = side * math.sqrt(h2)
     ux, uy = dx / d, dy / d
     return ax + a * ux - h * uy, ay + a * uy + h * ux

@@ -11,8 +11,10 @@ apply an RPDO at the next SYNC).
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from ..config import checked, non_negative, positive
 from ..model import FiveBar
@@ -32,11 +34,65 @@ class PlantConfig:
     max_substep_s: float = checked(0.001, positive, "a positive integration step (s)")
 
 
+class Forces(NamedTuple):
+    """Motor torques the controllers' model does not know: friction and a disturbance."""
+    viscous_nms: float
+    coulomb_nm: float
+    coulomb_smoothing_radps: float
+    disturbance_nm: float
+    disturbance_radps: float     # 2π·frequency
+
+
+def motor_accelerations(g, k, assembly, f: Forces, th2, th5, w2, w5, t2, t5, time):
+    """(a2, a5) of the plant under the motor torques (t2, t5) at `time` (s)."""
+    if f.viscous_nms or f.coulomb_nm:
+        eps = f.coulomb_smoothing_radps
+        t2 -= f.viscous_nms * w2 + f.coulomb_nm * math.tanh(w2 / eps)
+        t5 -= f.viscous_nms * w5 + f.coulomb_nm * math.tanh(w5 / eps)
+    if f.disturbance_nm:
+        d = f.disturbance_nm * math.sin(f.disturbance_radps * time)
+        t2, t5 = t2 + d, t5 - d
+    ls = kinematics.link_state(g, th2, th5, assembly)
+    return dynamics.accelerations(*dynamics.mass_and_bias(g, k, ls, w2, w5), t2, t5)
+
+
+def rk4(g, k, assembly, f: Forces, q2, q5, v2, v5, time, t2, t5, h, substeps):
+    """(q2, q5, v2, v5, time) after `substeps` RK4 steps of h seconds with the torques held.
+
+    Pure floats: `fivebar_rt.sim.compiled` compiles this same source with numba."""
+    for _ in range(substeps):
+        a2, a5 = motor_accelerations(g, k, assembly, f, q2, q5, v2, v5, t2, t5, time)
+        b2, b5 = motor_accelerations(g, k, assembly, f, q2 + 0.5 * h * v2, q5 + 0.5 * h * v5,
+                                     v2 + 0.5 * h * a2, v5 + 0.5 * h * a5, t2, t5, time + 0.5 * h)
+        c2, c5 = motor_accelerations(g, k, assembly, f, q2 + 0.5 * h * (v2 + 0.5 * h * a2),
+                                     q5 + 0.5 * h * (v5 + 0.5 * h * a5),
+                                     v2 + 0.5 * h * b2, v5 + 0.5 * h * b5, t2, t5, time + 0.5 * h)
+        d2, d5 = motor_accelerations(g, k, assembly, f, q2 + h * (v2 + 0.5 * h * b2), q5 + h * (v5 + 0.5 * h * b5),
+                                     v2 + h * c2, v5 + h * c5, t2, t5, time + h)
+        q2 += h * (v2 + h * (a2 + b2 + c2) / 6.0)
+        q5 += h * (v5 + h * (a5 + b5 + c5) / 6.0)
+        v2 += h * (a2 + 2.0 * b2 + 2.0 * c2 + d2) / 6.0
+        v5 += h * (a5 + 2.0 * b5 + 2.0 * c5 + d5) / 6.0
+        time += h
+    return q2, q5, v2, v5, time
+
+
+def compiled_available() -> bool:
+    """Whether numba is installed (the `fast` extra): Plant then integrates in compiled code."""
+    return importlib.util.find_spec("numba") is not None
+
+
 class Plant:
-    """True state of the linkage; `step(T2, T5)` advances one control period."""
+    """True state of the linkage; `step(T2, T5)` advances one control period.
+
+    `compiled`: integrate with the numba-compiled `rk4` (same source, same
+    floats to ≤ 1e-12); None = whenever numba is installed. numba is imported
+    here, on the first compiled plant, never by `import fivebar_rt`.
+    """
 
     def __init__(self, nominal: FiveBar, config: PlantConfig, dt: float, torque_limit_nm: float,
-                 counts_per_rev: int, th2: float, th5: float, w2: float = 0.0, w5: float = 0.0):
+                 counts_per_rev: int, th2: float, th5: float, w2: float = 0.0, w5: float = 0.0,
+                 compiled: bool | None = None):
         self.robot = FiveBar(nominal.params.scaled(
             config.mass_scale, config.inertia_scale, payload_kg=nominal.params.payload_kg + config.payload_kg))
         self.config, self.dt, self.torque_limit_nm = config, dt, torque_limit_nm
@@ -45,18 +101,12 @@ class Plant:
         self.th2, self.th5, self.w2, self.w5 = th2, th5, w2, w5
         self.tau2 = self.tau5 = 0.0
         self.time = 0.0
-
-    def _accel(self, th2, th5, w2, w5, t2, t5, time):
-        c, robot = self.config, self.robot
-        if c.viscous_nms or c.coulomb_nm:
-            eps = c.coulomb_smoothing_radps
-            t2 -= c.viscous_nms * w2 + c.coulomb_nm * math.tanh(w2 / eps)
-            t5 -= c.viscous_nms * w5 + c.coulomb_nm * math.tanh(w5 / eps)
-        if c.disturbance_nm:
-            d = c.disturbance_nm * math.sin(2.0 * math.pi * c.disturbance_hz * time)
-            t2, t5 = t2 + d, t5 - d
-        ls = kinematics.link_state(robot.geometry, th2, th5, robot.assembly)
-        return dynamics.accelerations(*dynamics.mass_and_bias(robot.geometry, robot.inertia, ls, w2, w5), t2, t5)
+        self.forces = Forces(config.viscous_nms, config.coulomb_nm, config.coulomb_smoothing_radps,
+                             config.disturbance_nm, 2.0 * math.pi * config.disturbance_hz)
+        self.compiled = compiled_available() if compiled is None else compiled
+        if self.compiled:
+            from . import compiled as fast
+            self._fast, self._packed = fast.rk4_packed, fast.pack(self.robot, self.forces)
 
     def step(self, t2_nm: float, t5_nm: float) -> None:
         limit = self.torque_limit_nm
@@ -64,21 +114,14 @@ class Plant:
         t5 = min(max(t5_nm, -limit), limit)
         self.tau2, self.tau5 = t2, t5
         h = self.dt / self.substeps
-        q2, q5, v2, v5, time = self.th2, self.th5, self.w2, self.w5, self.time
-        accel = self._accel
-        for _ in range(self.substeps):
-            a2, a5 = accel(q2, q5, v2, v5, t2, t5, time)
-            b2, b5 = accel(q2 + 0.5 * h * v2, q5 + 0.5 * h * v5, v2 + 0.5 * h * a2, v5 + 0.5 * h * a5, t2, t5, time + 0.5 * h)
-            c2, c5 = accel(q2 + 0.5 * h * (v2 + 0.5 * h * a2), q5 + 0.5 * h * (v5 + 0.5 * h * a5),
-                           v2 + 0.5 * h * b2, v5 + 0.5 * h * b5, t2, t5, time + 0.5 * h)
-            d2, d5 = accel(q2 + h * (v2 + 0.5 * h * b2), q5 + h * (v5 + 0.5 * h * b5),
-                           v2 + h * c2, v5 + h * c5, t2, t5, time + h)
-            q2 += h * (v2 + h * (a2 + b2 + c2) / 6.0)
-            q5 += h * (v5 + h * (a5 + b5 + c5) / 6.0)
-            v2 += h * (a2 + 2.0 * b2 + 2.0 * c2 + d2) / 6.0
-            v5 += h * (a5 + 2.0 * b5 + 2.0 * c5 + d5) / 6.0
-            time += h
-        self.th2, self.th5, self.w2, self.w5, self.time = q2, q5, v2, v5, time
+        if self.compiled:
+            state = self._fast(self._packed, self.robot.assembly, self.th2, self.th5, self.w2, self.w5, self.time,
+                               t2, t5, h, self.substeps)
+        else:
+            r = self.robot
+            state = rk4(r.geometry, r.inertia, r.assembly, self.forces, self.th2, self.th5, self.w2, self.w5,
+                        self.time, t2, t5, h, self.substeps)
+        self.th2, self.th5, self.w2, self.w5, self.time = state
 
     def encoder_angles(self):
         """Motor angles as an encoder of `counts_per_rev` reports them (quantised)."""

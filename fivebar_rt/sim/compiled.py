@@ -1,0 +1,60 @@
+"""The plant's integrator compiled with numba from the model's own Python source.
+
+Nothing here restates the physics: `register_jitable` lets compiled code call
+the pure-float functions of `model.kinematics`, `model.dynamics` and
+`sim.plant` as they are, so there is one source of the dynamics and the
+compiled plant agrees with the pure one to rounding (tests hold it to 1e-12).
+Only `Plant` imports this module (numba is the optional `fast` extra; the
+daemon's control path never imports it).
+
+The compiled entry point takes its parameters packed in one float array:
+numba's dispatcher types floats and arrays in C but NamedTuples in Python,
+which would cost more than the whole step.
+
+`cache=True` keeps the machine code between runs, but numba checks only the
+timestamp of the file holding the entry point, not of the functions it calls;
+so the entry point's name carries a digest of the model sources, and an edit
+there compiles afresh instead of loading stale physics.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numba
+import numpy as np
+from numba.extending import register_jitable
+
+from ..model import FiveBar, dynamics, kinematics
+from . import plant
+
+for _fn in (kinematics.passive_joint, kinematics.link_state, kinematics._from_points, kinematics.convective,
+            dynamics.mass_and_bias, dynamics.accelerations, plant.motor_accelerations, plant.rk4):
+    register_jitable(_fn)
+
+_N_GEOMETRY, _N_INERTIA = len(kinematics.Geometry._fields), len(dynamics.Inertia._fields)
+
+
+def pack(robot: FiveBar, forces: plant.Forces) -> np.ndarray:
+    """The float array `rk4_packed` reads: geometry, inertia, forces, in field order."""
+    return np.array([*robot.geometry, *robot.inertia, *forces], dtype=np.float64)
+
+
+def _rk4_packed(p, assembly, q2, q5, v2, v5, time, t2, t5, h, substeps):
+    g = kinematics.Geometry(p[0], p[1], p[2], p[3], p[4])
+    k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16], p[17])
+    f = plant.Forces(p[18], p[19], p[20], p[21], p[22])
+    return plant.rk4(g, k, assembly, f, q2, q5, v2, v5, time, t2, t5, h, substeps)
+
+
+def _model_digest() -> str:
+    sources = (kinematics.__file__, dynamics.__file__, plant.__file__, __file__)
+    return hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()[:16]
+
+
+assert (_N_GEOMETRY, _N_INERTIA, len(plant.Forces._fields)) == (5, 13, 5), "update _rk4_packed's unpacking"
+_rk4_packed.__qualname__ = f"_rk4_packed_{_model_digest()}"
+# Compiled (or loaded from the cache) now, at import, not in the first step of a run.
+rk4_packed = numba.njit(
+    "UniTuple(float64, 5)(float64[::1], int64, float64, float64, float64, float64, float64, float64, float64, "
+    "float64, int64)", cache=True)(_rk4_packed)

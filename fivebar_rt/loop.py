@@ -27,7 +27,7 @@ from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
 from .daemon_config import DaemonConfig
-from .fieldbus import CiA402State, FieldbusError, Master, open_bus
+from .fieldbus import CiA402State, FieldbusError, Master, emcy_text, open_bus
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
 from .model import FiveBar
 from .ops.protocol import encode_reply
@@ -37,7 +37,12 @@ from .trajectory import JointTrajectory, Path, TrajectoryError, check_workspace,
 
 STOPPED_STATES = frozenset({CiA402State.SWITCH_ON_DISABLED, CiA402State.READY_TO_SWITCH_ON,
                             CiA402State.NOT_READY_TO_SWITCH_ON, CiA402State.FAULT})
-_INDEX = {name: i for i, name in enumerate(CYCLE_FIELD_NAMES)}
+# The order Daemon._record builds its tuple in; a record layout change must change both.
+_RECORD_ORDER = ("cycle", "t", "th2", "th5", "w2", "w5", "th2_ref", "th5_ref", "w2_ref", "w5_ref", "a2_ref",
+                 "a5_ref", "x", "y", "x_ref", "y_ref", "tau2", "tau5", "tau2_actual", "tau5_actual", "s2", "s5",
+                 "sdot2", "sdot5", "statusword2", "statusword5", "wake_late_us", "wait_us", "compute_us",
+                 "cycle_us", "flags")
+assert _RECORD_ORDER == CYCLE_FIELD_NAMES, "Daemon._record is out of step with log.record's field order"
 # Plain ints: IntFlag arithmetic builds enum objects, too slow for every cycle.
 _SAT2, _SAT5, _MISS2, _MISS5 = (int(f) for f in (Flag.SATURATED_2, Flag.SATURATED_5,
                                                  Flag.TPDO_MISSING_2, Flag.TPDO_MISSING_5))
@@ -81,7 +86,6 @@ class Daemon:
         self.step = ControlStep(self.robot, controller, self.track_trajectory, self.period_s,
                                 config.controllers.estimator.velocity_bandwidth_hz,
                                 config.robot.motors.torque_limit_nm)
-        self.record = [0.0] * len(CYCLE_FIELD_NAMES)
         self.phase = Phase.NONE
         self.stop_request: str | None = None     # set by a signal handler or an operator command
         self.fault: Fault | None = None
@@ -150,7 +154,7 @@ class Daemon:
         return self._finish()
 
     def _cycle(self) -> None:
-        master, record = self.master, self.record
+        master = self.master
         wake_late_ns = self.clock.wait()                           # sleep to the absolute deadline
         woke_ns = time.monotonic_ns()
         woke_cpu_ns = time.thread_time_ns()
@@ -159,6 +163,8 @@ class Daemon:
         read_ns = time.monotonic_ns()
         axis2, axis5 = feedback.axes
         th2, th5 = axis2.angle_rad, axis5.angle_rad
+        if feedback.emcy:                                          # rare: each EMCY frame becomes an event
+            self._emcy_events(feedback.emcy)
 
         tau2 = tau5 = 0.0
         flags = _PHASE_BITS[self.phase]
@@ -194,14 +200,15 @@ class Daemon:
         own_work = time.thread_time_ns() - woke_cpu_ns > self.clock.period_ns // 2
         self.slow_streak = self.slow_streak + 1 if overrun == "slow_cycle" and own_work else 0
         if self.log is not None and self.motion_start_cycle is not None:   # one record to the logger
+            handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
             if overrun is not None:
                 flags |= _LATE if overrun == "late_wake" else _SLOW
             if self.fault is not None:
                 flags |= _FAULT
-            self._fill_record(record, th2, th5, tau2, tau5, axis2, axis5, wake_late_ns, read_ns - woke_ns,
-                              computed_ns - read_ns, flags)
-            self.log.write_cycle(record)
+            self.log.write_cycle(self._record(th2, th5, tau2, tau5, axis2, axis5, wake_late_ns,
+                                              read_ns - woke_ns, computed_ns - read_ns, flags))
+            self.stats.record_log(time.monotonic_ns() - handoff_ns)
         self.cycle += 1
 
     # --- phases ------------------------------------------------------------------------------
@@ -337,27 +344,28 @@ class Daemon:
         if error > self.error_max:
             self.error_max = error
 
-    def _fill_record(self, r, th2, th5, tau2, tau5, axis2, axis5, wake_late_ns, wait_ns, compute_ns, flags):
+    def _record(self, th2, th5, tau2, tau5, axis2, axis5, wake_late_ns, wait_ns, compute_ns, flags) -> tuple:
+        """The cycle's record, in CYCLE_FIELD_NAMES order (checked at import against _RECORD_ORDER).
+
+        One tuple display: ≈ 4× cheaper than filling a list by field index on this thread."""
         step, ref, out = self.step, self.step.ref, self.step.out
-        moving = self.phase == Phase.APPROACH or self.phase == Phase.TRACK
-        i = _INDEX
-        r[i["cycle"]] = self.cycle - self.motion_start_cycle
-        r[i["t"]] = (self.cycle - self.track_start_cycle) * self.period_s   # negative while approaching
-        r[i["th2"]], r[i["th5"]] = th2, th5
-        r[i["w2"]], r[i["w5"]] = step.state.w2, step.state.w5
-        r[i["th2_ref"]], r[i["th5_ref"]], r[i["w2_ref"]], r[i["w5_ref"]] = ref.th2, ref.th5, ref.w2, ref.w5
-        r[i["a2_ref"]], r[i["a5_ref"]] = ref.a2, ref.a5
-        r[i["x"]], r[i["y"]] = (step.x, step.y) if moving else (math.nan, math.nan)
-        r[i["x_ref"]], r[i["y_ref"]] = (ref.x, ref.y) if moving else (math.nan, math.nan)
-        r[i["tau2"]], r[i["tau5"]] = tau2, tau5
-        r[i["tau2_actual"]], r[i["tau5_actual"]] = axis2.torque_actual_nm, axis5.torque_actual_nm
-        r[i["s2"]], r[i["s5"]], r[i["sdot2"]], r[i["sdot5"]] = out.s2, out.s5, out.sdot2, out.sdot5
-        r[i["statusword2"]], r[i["statusword5"]] = axis2.statusword, axis5.statusword
-        r[i["wake_late_us"]] = wake_late_ns / 1e3
-        r[i["wait_us"]] = wait_ns / 1e3
-        r[i["compute_us"]] = compute_ns / 1e3
-        r[i["cycle_us"]] = self.period_s * 1e6 + wake_late_ns / 1e3
-        r[i["flags"]] = flags | (_OVERFLOW if self.log.dropped else 0)
+        if self.phase == Phase.APPROACH or self.phase == Phase.TRACK:
+            x, y, x_ref, y_ref = step.x, step.y, ref.x, ref.y
+        else:
+            x = y = x_ref = y_ref = math.nan
+        wake_late_us = wake_late_ns / 1e3
+        return (self.cycle - self.motion_start_cycle, (self.cycle - self.track_start_cycle) * self.period_s,
+                th2, th5, step.state.w2, step.state.w5, ref.th2, ref.th5, ref.w2, ref.w5, ref.a2, ref.a5,
+                x, y, x_ref, y_ref, tau2, tau5, axis2.torque_actual_nm, axis5.torque_actual_nm,
+                out.s2, out.s5, out.sdot2, out.sdot5, axis2.statusword, axis5.statusword,
+                wake_late_us, wait_ns / 1e3, compute_ns / 1e3, self.period_s * 1e6 + wake_late_us,
+                flags | (_OVERFLOW if self.log.dropped else 0))
+
+    def _emcy_events(self, queue) -> None:
+        while queue:
+            e = queue.popleft()
+            self._event("emcy", f"node {e.node_id}: EMCY 0x{e.code:04X} ({emcy_text(e.code)}), "
+                                f"error register 0x{e.register:02X}, data {e.data.hex(' ')}", e.code)
 
     def _event(self, kind: str, text: str, code: int = 0) -> None:
         if self.log is not None:
@@ -413,7 +421,7 @@ class Daemon:
             f"missed deadlines: {self.clock.missed}",
             "timing (µs)    median     p99   p99.9     max",
         ]
-        for metric in ("wake_late", "wait", "compute", "total"):
+        for metric in ("wake_late", "wait", "compute", "total") + (("log",) if self.log is not None else ()):
             lines.append(f"  {metric:<10} {us(metric, 'median'):8.1f}{us(metric, 'p99'):8.1f}"
                          f"{us(metric, 'p999'):8.1f}{us(metric, 'max'):8.1f}")
         lines.append(f"tracking error: RMS {rms:.4f} mm, max {self.error_max * 1e3:.4f} mm")

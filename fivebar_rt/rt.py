@@ -243,7 +243,7 @@ def gc_frozen() -> Iterator[None]:
 
 LATE_WAKE = "late_wake"
 SLOW_CYCLE = "slow_cycle"
-METRICS = ("wake_late", "wait", "compute", "total")
+METRICS = ("wake_late", "wait", "compute", "total", "log")
 
 
 def percentiles(values_ns) -> dict[str, float]:
@@ -260,15 +260,17 @@ def percentiles(values_ns) -> dict[str, float]:
 class TimingStats:
     """Per-cycle timings in preallocated rings, and overrun counts.
 
-    One cycle is four durations in ns, all measured from the loop's clock:
+    One cycle is up to five durations in ns, all measured from the loop's clock:
     - wake_late: wake-up minus the cycle's deadline (`DeadlineClock.wait()`),
     - wait: waiting for the drives' TPDOs after SYNC,
     - compute: the code's own share (decode + control + encode),
     - total: the cycle's deadline (`DeadlineClock.deadline_ns`) to the end
-      of its work.
+      of its work;
+    and, stored by `record_log()` after the cycle is timed:
+    - log: handing the cycle's record to the logger (0 when nothing is logged).
 
     The rings hold the last `capacity` cycles (default 120 000, two minutes
-    at 1 kHz, 3.8 MB); percentiles and max in `summary()` cover those, the
+    at 1 kHz, 4.8 MB); percentiles and max in `summary()` cover those, the
     counts cover every recorded cycle. `record()` stores four ints and
     compares one; it allocates nothing gc-tracked.
 
@@ -291,7 +293,7 @@ class TimingStats:
         self._next = 0
         self._rings = {metric: array("q", bytes(8 * capacity)) for metric in METRICS}
         # Bound once: record() stores through these without a dict lookup.
-        self._wake_late, self._wait, self._compute, self._total = self._rings.values()
+        self._wake_late, self._wait, self._compute, self._total, self._log = self._rings.values()
 
     def record(self, wake_late_ns: int, wait_ns: int, compute_ns: int, total_ns: int) -> str | None:
         """Store one cycle; return its overrun kind, or None when it fitted."""
@@ -300,6 +302,7 @@ class TimingStats:
         self._wait[i] = wait_ns
         self._compute[i] = compute_ns
         self._total[i] = total_ns
+        self._log[i] = 0
         self._next = 0 if i + 1 == self.capacity else i + 1
         self.cycles += 1
         if total_ns <= self.period_ns:
@@ -308,6 +311,10 @@ class TimingStats:
         kind = LATE_WAKE if total_ns - wake_late_ns <= self.period_ns else SLOW_CYCLE
         self.overrun(kind)
         return kind
+
+    def record_log(self, log_ns: int) -> None:
+        """The log hand-off's duration for the cycle `record()` stored last (it happens after timing)."""
+        self._log[self._next - 1] = log_ns
 
     def overrun(self, kind: str) -> None:
         """Count one overrun of `kind` ('late_wake' or 'slow_cycle').

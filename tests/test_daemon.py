@@ -104,6 +104,20 @@ def test_each_injected_fault_ends_in_a_bounded_safe_stop(daemon_on_sim, name, in
     assert any(m.startswith("fivebar-rt: stopping:") for m in daemon.messages)
 
 
+def test_an_emcy_frame_is_logged_as_an_event_with_its_code_and_meaning(daemon_on_sim, tmp_path):
+    from fivebar_rt.log import LogWriter, read_log
+    daemon, drives, master = daemon_on_sim(duration_s=5.0)
+    path = tmp_path / "emcy.mcap"
+    with LogWriter(path, {"test": "emcy"}, {}, CONFIG.loop.rate_hz) as log:
+        daemon.log = log
+        _inject_when_tracking(daemon, lambda: drives.raise_fault(1, code=0x2310, register=0x02))
+        daemon.run()
+    emcy = [e for e in read_log(path, strict=True).events if e.kind == "emcy"]
+    assert [e.code for e in emcy] == [0x2310]
+    assert "node 1: EMCY 0x2310 (current error), error register 0x03" in emcy[0].text
+    assert any("EMCY 0x2310" in m for m in daemon.messages)
+
+
 def test_following_error_limit_stops_the_robot(daemon_on_sim):
     daemon, drives, master = daemon_on_sim(duration_s=3.0, approach_following_error_m=1e-6)
     outcome = daemon.run()

@@ -325,7 +325,7 @@ def test_status_stop_and_bad_requests_against_a_running_daemon(tmp_path, short_d
     s1 = json.loads(first.stdout)
     assert s1["ok"] and s1["state"] == "track" and s1["controller"] == "fsmc"
     assert s1["trajectory"]["kind"] == "circle" and s1["trajectory"]["t_s"] >= 0
-    assert set(s1["timing_us"]) == {"window_cycles", "wake_late", "wait", "compute", "total"}
+    assert set(s1["timing_us"]) == {"window_cycles", "wake_late", "wait", "compute", "total", "log"}
     assert all(set(s1["timing_us"][m]) == {"median", "p99", "max"} for m in ("wake_late", "compute", "total"))
     assert set(s1["overruns"]) == {"late_wake", "slow_cycle", "streak"}
     assert s1["tracking"]["error_mm"] is not None and s1["fault"] is None

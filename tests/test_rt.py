@@ -177,7 +177,8 @@ def test_timing_stats_percentiles_match_numpy_over_the_last_capacity_cycles():
     rng = np.random.default_rng(7)
     data = {metric: rng.integers(0, 900_000, size=1500) for metric in rt.METRICS}
     for i in range(1500):
-        stats.record(*(int(data[metric][i]) for metric in rt.METRICS))
+        stats.record(*(int(data[metric][i]) for metric in rt.METRICS[:4]))
+        stats.record_log(int(data["log"][i]))
     summary = stats.summary()
     assert summary["cycles"] == 1500 and summary["window"] == capacity
     for metric in rt.METRICS:
@@ -187,6 +188,17 @@ def test_timing_stats_percentiles_match_numpy_over_the_last_capacity_cycles():
         got = [summary[metric][key] for key in ("median", "p99", "p999")]
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
         assert summary[metric]["max"] == recent.max()
+
+
+def test_log_hand_off_time_belongs_to_the_cycle_recorded_last_and_is_zero_when_not_logged():
+    stats = rt.TimingStats(0.001, capacity=3)
+    for cycle in range(7):                       # wraps the ring twice
+        stats.record(1, 2, 3, 4)
+        if cycle % 2 == 0:
+            stats.record_log(100 + cycle)
+    # the last three cycles: 4 (logged), 5 (not), 6 (logged)
+    np.testing.assert_array_equal(stats.window("log"), [104, 0, 106])
+    assert stats.summary()["log"]["max"] == 106
 
 
 def test_timing_stats_before_the_ring_fills():

@@ -12,14 +12,14 @@ Modules, one job each:
 """
 from .bus import check_bus_config, open_bus, parse_bus_override
 from .cia402 import CiA402State, Target, next_controlword, state_from_statusword
-from .codec import OBJECTS, PdoLayout
+from .codec import OBJECTS, PdoLayout, emcy_text
 from .errors import FieldbusError
 from .master import AxisFeedback, EmcyEvent, Feedback, Master
 from .profile import AxisConfig, DriveProfile, load_profile
 
 __all__ = [
     "AxisConfig", "AxisFeedback", "Budget", "CiA402State", "DriveProfile", "EmcyEvent", "Feedback",
-    "FieldbusError", "Master", "OBJECTS", "PdoLayout", "Target", "check_bus_config", "cycle_budget",
+    "FieldbusError", "Master", "OBJECTS", "PdoLayout", "Target", "check_bus_config", "cycle_budget", "emcy_text",
     "frame_bits", "load_profile", "next_controlword", "open_bus", "parse_bus_override", "profile_budget",
     "state_from_statusword",
 ]

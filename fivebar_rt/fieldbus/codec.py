@@ -106,3 +106,35 @@ def decode_statusword(statusword: int) -> CiA402State:
 def decode_emcy(data) -> tuple[int, int, bytes]:
     """(error code, error register, manufacturer bytes) of an 8-byte EMCY payload."""
     return EMCY_STRUCT.unpack(bytes(data))
+
+
+# CiA 301 emergency error codes (table 21): the codes a drive commonly sends, then the classes
+# by their high byte/nibble. Drive-specific codes (0xFFxx, and the low bytes of a class) are the
+# manufacturer's: the drive manual explains them.
+_EMCY_CODES = {
+    0x0000: "error reset or no error",
+    0x1000: "generic error",
+    0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
+    0x8130: "life guard or heartbeat error",
+    0x8140: "recovered from bus off",
+    0x8150: "CAN-ID collision",
+    0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded",
+    0x8240: "unexpected SYNC data length",
+    0x8250: "RPDO timeout",
+}
+_EMCY_CLASSES = {0x2: "current", 0x3: "voltage", 0x4: "temperature", 0x5: "device hardware",
+                 0x6: "device software", 0x7: "additional modules", 0x8: "monitoring", 0x9: "external error"}
+
+
+def emcy_text(code: int) -> str:
+    """What a CiA 301 emergency error code means, as far as the standard says."""
+    if code in _EMCY_CODES:
+        return _EMCY_CODES[code]
+    if code >> 8 == 0xF0:
+        return "additional functions"
+    if code >> 8 == 0xFF:
+        return "device specific"
+    kind = _EMCY_CLASSES.get(code >> 12)
+    return f"{kind} error" if kind else "unknown error class"

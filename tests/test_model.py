@@ -191,6 +191,34 @@ def test_kinetic_energy_is_conserved_without_torque():
     assert max(abs(e - energy0) for e in energies) < 1e-7 * max(energy0, 1.0)
 
 
+def potential_energy(robot, th2, th5):
+    """-g·(first moment of every body), from the body positions of forward kinematics."""
+    p = robot.params
+    x, y, th3, th4 = robot.forward_kinematics(th2, th5)
+    e2, e5 = np.array([math.cos(th2), math.sin(th2)]), np.array([math.cos(th5), math.sin(th5)])
+    a, b = p.l2_m * e2, np.array([p.l1_m, 0.0]) + p.l5_m * e5
+    g3 = a + p.lg3_m * np.array([math.cos(th3), math.sin(th3)])
+    g4 = b + p.lg4_m * np.array([math.cos(th4), math.sin(th4)])
+    moment = (p.m2_kg * p.lg2_m * e2 + p.m5_kg * p.lg5_m * e5 + p.m3_kg * g3 + p.m4_kg * g4
+              + p.payload_kg * np.array([x, y]))
+    return -np.array(p.gravity_mps2) @ moment
+
+
+def test_energy_is_conserved_under_gravity_without_torque():
+    # Stood upright, with masses on the motor links and a payload: every gravity term acts.
+    robot = ROBOT.replaced(gravity_mps2=(1.5, -9.81), m2_kg=0.3, lg2_m=0.1, m5_kg=0.35, lg5_m=0.12, payload_kg=0.5)
+    state = np.array([*REF, 0.5, -0.4])
+
+    def energy(s):
+        return robot.kinetic_energy(*s) + potential_energy(robot, s[0], s[1])
+    energy0, swing = energy(state), 0.0
+    for _ in range(100):  # 50 ms of falling (it leaves the workspace soon after)
+        state = _rk4(robot, state, (0.0, 0.0), 5e-4)
+        swing = max(swing, abs(state[0] - REF[0]))
+        assert energy(state) == pytest.approx(energy0, abs=1e-10)   # RK4's error here: ~1e-12
+    assert swing > 0.03 and robot.kinetic_energy(*state) > 0.1    # gravity did work: it started at 5 mJ
+
+
 def test_power_balance_with_torque():
     state = np.array([*REF, 0.5, 0.8])
     torque = (0.7, -0.4)

@@ -17,67 +17,66 @@ from .kinematics import Geometry, LinkState, convective
 
 
 class Inertia(NamedTuple):
-    jo2: float
-    jo5: float
-    m3: float
-    j3: float
-    lg3: float
-    m4: float
-    j4: float
-    lg4: float
-    payload: float
-    m2lg2: float  # first moments of links 2 and 5: gravity only
-    m5lg5: float
+    """The robot's mass properties lumped for the reduced dynamics (`lumped` builds them).
+
+    Link 3 and the payload move with joint A, link 4 with joint B, so each
+    enters through its inertia about that joint and its coupling to the
+    motor link: six numbers (four more for gravity), and M and h take a few dozen operations.
+    """
+    jm2: float   # jo2 + (m3 + mp)·l2²: motor 2's axis carrying link 3 and the payload at A
+    jm5: float   # jo5 + m4·l5²
+    i3: float    # j3 + m3·lg3² + mp·l3²: link 3 and the payload about A
+    i4: float    # j4 + m4·lg4²: link 4 about B
+    k3: float    # (m3·lg3 + mp·l3)·l2: coupling of link 3 to link 2
+    k4: float    # m4·lg4·l5: coupling of link 4 to link 5
+    q2: float    # first moments (kg·m) for gravity: of what motor 2 carries at A and its own link,
+    q3: float    # of link 3 and the payload about A,
+    q4: float    # of link 4 about B,
+    q5: float    # of what motor 5 carries at B and its own link
     gx: float
     gy: float
 
 
+def lumped(p) -> Inertia:
+    """`Inertia` of a `RobotParams`."""
+    mp = p.payload_kg
+    return Inertia(
+        jm2=p.jo2_kgm2 + (p.m3_kg + mp) * p.l2_m ** 2, jm5=p.jo5_kgm2 + p.m4_kg * p.l5_m ** 2,
+        i3=p.j3_kgm2 + p.m3_kg * p.lg3_m ** 2 + mp * p.l3_m ** 2, i4=p.j4_kgm2 + p.m4_kg * p.lg4_m ** 2,
+        k3=(p.m3_kg * p.lg3_m + mp * p.l3_m) * p.l2_m, k4=p.m4_kg * p.lg4_m * p.l5_m,
+        q2=p.m2_kg * p.lg2_m + (p.m3_kg + mp) * p.l2_m, q3=p.m3_kg * p.lg3_m + mp * p.l3_m,
+        q4=p.m4_kg * p.lg4_m, q5=p.m5_kg * p.lg5_m + p.m4_kg * p.l5_m,
+        gx=p.gravity_mps2[0], gy=p.gravity_mps2[1])
+
+
 def mass_and_bias(g: Geometry, k: Inertia, ls: LinkState, w2, w5):
-    """(m11, m12, m22, h2, h5) of M q̈ + h = τ at this pose and speed."""
-    l2, l3, l5 = g.l2, g.l3, g.l5
-    c2, s2, c3, s3, c4, s4, c5, s5 = ls.c2, ls.s2, ls.c3, ls.s3, ls.c4, ls.s4, ls.c5, ls.s5
-    d32, d35, d42, d45 = ls.d32, ls.d35, ls.d42, ls.d45
+    """(m11, m12, m22, h2, h5) of M q̈ + h = τ at this pose and speed.
+
+    Written out per body (velocity of link 3's point at distance r from A:
+    l2·w2·e2⊥ + r·w3·e3⊥, and alike for link 4 from B), then summed with
+    the lumped constants; the products of unit vectors are the cosines and
+    sines of th3 − th2 and th4 − th5.
+    """
+    c2, s2, c3, s3, c4, s4, c5, s5, _, _, _, d32, d35, d42, d45 = ls
+    jm2, jm5, i3, i4, k3, k4, q2, q3, q4, q5, gx, gy = k
     w3, w4, a3, a4 = convective(g, ls, w2, w5)
-    w2s, w5s, w3s, w4s = w2 * w2, w5 * w5, w3 * w3, w4 * w4
-
-    # Centre of mass of link 3: columns of its Jacobian and its convective acceleration.
-    lg3 = k.lg3
-    g3x2, g3y2 = -l2 * s2 - lg3 * s3 * d32, l2 * c2 + lg3 * c3 * d32
-    g3x5, g3y5 = -lg3 * s3 * d35, lg3 * c3 * d35
-    a3x = -l2 * c2 * w2s + lg3 * (-s3 * a3 - c3 * w3s)
-    a3y = -l2 * s2 * w2s + lg3 * (c3 * a3 - s3 * w3s)
-    # Centre of mass of link 4.
-    lg4 = k.lg4
-    g4x2, g4y2 = -lg4 * s4 * d42, lg4 * c4 * d42
-    g4x5, g4y5 = -l5 * s5 - lg4 * s4 * d45, l5 * c5 + lg4 * c4 * d45
-    a4x = -l5 * c5 * w5s + lg4 * (-s4 * a4 - c4 * w4s)
-    a4y = -l5 * s5 * w5s + lg4 * (c4 * a4 - s4 * w4s)
-
-    m3, m4, j3, j4 = k.m3, k.m4, k.j3, k.j4
-    m11 = k.jo2 + m3 * (g3x2 * g3x2 + g3y2 * g3y2) + j3 * d32 * d32 + m4 * (g4x2 * g4x2 + g4y2 * g4y2) + j4 * d42 * d42
-    m12 = m3 * (g3x2 * g3x5 + g3y2 * g3y5) + j3 * d32 * d35 + m4 * (g4x2 * g4x5 + g4y2 * g4y5) + j4 * d42 * d45
-    m22 = k.jo5 + m3 * (g3x5 * g3x5 + g3y5 * g3y5) + j3 * d35 * d35 + m4 * (g4x5 * g4x5 + g4y5 * g4y5) + j4 * d45 * d45
-
-    f3x, f3y = m3 * (a3x - k.gx), m3 * (a3y - k.gy)
-    f4x, f4y = m4 * (a4x - k.gx), m4 * (a4y - k.gy)
-    h2 = g3x2 * f3x + g3y2 * f3y + j3 * d32 * a3 + g4x2 * f4x + g4y2 * f4y + j4 * d42 * a4
-    h5 = g3x5 * f3x + g3y5 * f3y + j3 * d35 * a3 + g4x5 * f4x + g4y5 * f4y + j4 * d45 * a4
-    # Links 2 and 5 feel gravity through their first moments about the motor axes.
-    h2 -= k.m2lg2 * (-s2 * k.gx + c2 * k.gy)
-    h5 -= k.m5lg5 * (-s5 * k.gx + c5 * k.gy)
-
-    mp = k.payload
-    if mp:
-        l3 = g.l3
-        jpx2, jpy2 = -l2 * s2 - l3 * s3 * d32, l2 * c2 + l3 * c3 * d32
-        jpx5, jpy5 = -l3 * s3 * d35, l3 * c3 * d35
-        fpx = mp * (-l2 * c2 * w2s + l3 * (-s3 * a3 - c3 * w3s) - k.gx)
-        fpy = mp * (-l2 * s2 * w2s + l3 * (c3 * a3 - s3 * w3s) - k.gy)
-        m11 += mp * (jpx2 * jpx2 + jpy2 * jpy2)
-        m12 += mp * (jpx2 * jpx5 + jpy2 * jpy5)
-        m22 += mp * (jpx5 * jpx5 + jpy5 * jpy5)
-        h2 += jpx2 * fpx + jpy2 * fpy
-        h5 += jpx5 * fpx + jpy5 * fpy
+    c23, s23 = c2 * c3 + s2 * s3, c2 * s3 - s2 * c3
+    c54, s54 = c5 * c4 + s5 * s4, c5 * s4 - s5 * c4
+    k3c, k4c = k3 * c23, k4 * c54
+    i3d32, i4d45 = i3 * d32, i4 * d45
+    m11 = jm2 + d32 * (i3d32 + 2.0 * k3c) + i4 * d42 * d42
+    m12 = d35 * (i3d32 + k3c) + d42 * (i4d45 + k4c)
+    m22 = jm5 + d45 * (i4d45 + 2.0 * k4c) + i3 * d35 * d35
+    # Generalised forces of the bodies' accelerations at zero motor acceleration.
+    f3 = k3 * s23 * w2 * w2 + i3 * a3
+    f4 = k4 * s54 * w5 * w5 + i4 * a4
+    h2 = k3 * (a3 * c23 - w3 * w3 * s23) + d32 * f3 + d42 * f4
+    h5 = k4 * (a4 * c54 - w4 * w4 * s54) + d35 * f3 + d45 * f4
+    if gx or gy:
+        # Potential -g·(first moments along e2, e3, e4, e5): its gradient, through the link rates.
+        g3, g4 = q3 * (gy * c3 - gx * s3), q4 * (gy * c4 - gx * s4)
+        h2 -= q2 * (gy * c2 - gx * s2) + d32 * g3 + d42 * g4
+        h5 -= q5 * (gy * c5 - gx * s5) + d35 * g3 + d45 * g4
     return m11, m12, m22, h2, h5
 
 

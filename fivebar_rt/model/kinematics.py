@@ -106,66 +106,73 @@ class LinkState(NamedTuple):
 def link_state(g: Geometry, th2, th5, assembly, near=None) -> LinkState:
     """All link directions at (th2, th5) in the given assembly mode, or, with
     `near` = (x, y), in whichever mode puts P nearer that point (continuity)."""
+    l1, l2, l3, l4, l5 = g
     c2, s2, c5, s5 = math.cos(th2), math.sin(th2), math.cos(th5), math.sin(th5)
-    ax, ay = g.l2 * c2, g.l2 * s2
-    bx, by = g.l1 + g.l5 * c5, g.l5 * s5
-    px, py = passive_joint(ax, ay, bx, by, g.l3, g.l4, assembly)
+    ax, ay = l2 * c2, l2 * s2
+    bx, by = l1 + l5 * c5, l5 * s5
     if near is not None:
-        # The other mode's P mirrors this one across the line A -> B.
-        qx, qy = 2.0 * ax - px, 2.0 * ay - py
-        ux, uy = bx - ax, by - ay
-        k = 2.0 * ((px - ax) * ux + (py - ay) * uy) / (ux * ux + uy * uy)
-        qx, qy = qx + k * ux, qy + k * uy
-        if (qx - near[0]) ** 2 + (qy - near[1]) ** 2 < (px - near[0]) ** 2 + (py - near[1]) ** 2:
-            px, py = qx, qy
+        # The two modes' points mirror each other across the line A -> B, so the
+        # nearer one is on near's side of it (a tie keeps the given mode).
+        if ((bx - ax) * (near[1] - ay) - (by - ay) * (near[0] - ax)) * assembly < 0.0:
+            assembly = -assembly
+    px, py = passive_joint(ax, ay, bx, by, l3, l4, assembly)
     return _from_points(g, c2, s2, c5, s5, ax, ay, bx, by, px, py)
 
 
 def inverse_state(g: Geometry, x, y, side_a, side_b):
     """(th2, th5, LinkState) for P at (x, y): the joints come out of the inverse
     kinematics as points, so the link state needs no further trigonometry."""
-    ax, ay = passive_joint(0.0, 0.0, x, y, g.l2, g.l3, side_a)
-    bx, by = passive_joint(g.l1, 0.0, x, y, g.l5, g.l4, side_b)
-    c2, s2, c5, s5 = ax / g.l2, ay / g.l2, (bx - g.l1) / g.l5, by / g.l5
-    return math.atan2(ay, ax), math.atan2(by, bx - g.l1), _from_points(g, c2, s2, c5, s5, ax, ay, bx, by, x, y)
+    l1, l2, l3, l4, l5 = g
+    ax, ay = passive_joint(0.0, 0.0, x, y, l2, l3, side_a)
+    bx, by = passive_joint(l1, 0.0, x, y, l5, l4, side_b)
+    c2, s2, c5, s5 = ax / l2, ay / l2, (bx - l1) / l5, by / l5
+    return math.atan2(ay, ax), math.atan2(by, bx - l1), _from_points(g, c2, s2, c5, s5, ax, ay, bx, by, x, y)
 
 
 def _from_points(g: Geometry, c2, s2, c5, s5, ax, ay, bx, by, px, py) -> LinkState:
-    c3, s3 = (px - ax) / g.l3, (py - ay) / g.l3
-    c4, s4 = (px - bx) / g.l4, (py - by) / g.l4
+    _, l2, l3, l4, l5 = g
+    c3, s3 = (px - ax) / l3, (py - ay) / l3
+    c4, s4 = (px - bx) / l4, (py - by) / l4
     det = c3 * s4 - s3 * c4
     if det == 0.0:
         raise KinematicsError("parallel singularity: links 3 and 4 aligned")
     # Velocity loop closure l2 e2' w2 + l3 e3' w3 = l5 e5' w5 + l4 e4' w4, projected on e4 and e3.
-    d32 = -g.l2 * (c2 * s4 - s2 * c4) / (g.l3 * det)
-    d35 = g.l5 * (c5 * s4 - s5 * c4) / (g.l3 * det)
-    d42 = -g.l2 * (c2 * s3 - s2 * c3) / (g.l4 * det)
-    d45 = g.l5 * (c5 * s3 - s5 * c3) / (g.l4 * det)
+    r3, r4 = 1.0 / (l3 * det), 1.0 / (l4 * det)
+    d32 = -l2 * (c2 * s4 - s2 * c4) * r3
+    d35 = l5 * (c5 * s4 - s5 * c4) * r3
+    d42 = -l2 * (c2 * s3 - s2 * c3) * r4
+    d45 = l5 * (c5 * s3 - s5 * c3) * r4
     return LinkState(c2, s2, c3, s3, c4, s4, c5, s5, px, py, det, d32, d35, d42, d45)
 
 
 def jacobian(g: Geometry, ls: LinkState):
     """Task Jacobian ((dx/dth2, dx/dth5), (dy/dth2, dy/dth5)) from P = A + l3 e3."""
-    return ((-g.l2 * ls.s2 - g.l3 * ls.s3 * ls.d32, -g.l3 * ls.s3 * ls.d35),
-            (g.l2 * ls.c2 + g.l3 * ls.c3 * ls.d32, g.l3 * ls.c3 * ls.d35))
+    _, l2, l3, _, _ = g
+    c2, s2, c3, s3, _, _, _, _, _, _, _, d32, d35, _, _ = ls
+    return ((-l2 * s2 - l3 * s3 * d32, -l3 * s3 * d35),
+            (l2 * c2 + l3 * c3 * d32, l3 * c3 * d35))
 
 
 def convective(g: Geometry, ls: LinkState, w2, w5):
     """(w3, w4, c3, c4): passive rates and the passive accelerations at zero motor acceleration."""
-    w3 = ls.d32 * w2 + ls.d35 * w5
-    w4 = ls.d42 * w2 + ls.d45 * w5
-    rx = g.l2 * ls.c2 * w2 * w2 + g.l3 * ls.c3 * w3 * w3 - g.l5 * ls.c5 * w5 * w5 - g.l4 * ls.c4 * w4 * w4
-    ry = g.l2 * ls.s2 * w2 * w2 + g.l3 * ls.s3 * w3 * w3 - g.l5 * ls.s5 * w5 * w5 - g.l4 * ls.s4 * w4 * w4
-    c3 = (rx * ls.c4 + ry * ls.s4) / (g.l3 * ls.det)
-    c4 = (rx * ls.c3 + ry * ls.s3) / (g.l4 * ls.det)
-    return w3, w4, c3, c4
+    _, l2, l3, l4, l5 = g
+    c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
+    w3 = d32 * w2 + d35 * w5
+    w4 = d42 * w2 + d45 * w5
+    # Centripetal terms of the loop closure, l·w² along each link.
+    u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
+    rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
+    ry = u2 * s2 + u3 * s3 - u5 * s5 - u4 * s4
+    return w3, w4, (rx * c4 + ry * s4) / (l3 * det), (rx * c3 + ry * s3) / (l4 * det)
 
 
 def task_convective(g: Geometry, ls: LinkState, w2, w5):
     """Acceleration of P when both motor accelerations are zero (J̇·q̇)."""
-    w3, _, c3, _ = convective(g, ls, w2, w5)
-    return (-g.l2 * ls.c2 * w2 * w2 + g.l3 * (-ls.s3 * c3 - ls.c3 * w3 * w3),
-            -g.l2 * ls.s2 * w2 * w2 + g.l3 * (ls.c3 * c3 - ls.s3 * w3 * w3))
+    w3, _, a3, _ = convective(g, ls, w2, w5)
+    _, l2, l3, _, _ = g
+    c2, s2, c3, s3 = ls.c2, ls.s2, ls.c3, ls.s3
+    u2, u3 = l2 * w2 * w2, l3 * w3 * w3
+    return -u2 * c2 - l3 * s3 * a3 - u3 * c3, -u2 * s2 + l3 * c3 * a3 - u3 * s3
 
 
 def singularity_measures(ls: LinkState):

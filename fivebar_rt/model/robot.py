@@ -20,10 +20,7 @@ class FiveBar:
         self.params = params
         p = params
         self.geometry = kinematics.Geometry(p.l1_m, p.l2_m, p.l3_m, p.l4_m, p.l5_m)
-        self.inertia = dynamics.Inertia(
-            p.jo2_kgm2, p.jo5_kgm2, p.m3_kg, p.j3_kgm2, p.lg3_m, p.m4_kg, p.j4_kgm2, p.lg4_m,
-            p.payload_kg, p.m2_kg * p.lg2_m, p.m5_kg * p.lg5_m, p.gravity_mps2[0], p.gravity_mps2[1],
-        )
+        self.inertia = dynamics.lumped(p)
         self.assembly = _ASSEMBLY_SIGN[p.assembly_mode]
         self.working_sides = WORKING_MODE_SIDES[p.working_mode]
 

@@ -42,8 +42,8 @@ def pack(robot: FiveBar, forces: plant.Forces) -> np.ndarray:
 
 def _rk4_packed(p, assembly, q2, q5, v2, v5, time, t2, t5, h, substeps):
     g = kinematics.Geometry(p[0], p[1], p[2], p[3], p[4])
-    k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16], p[17])
-    f = plant.Forces(p[18], p[19], p[20], p[21], p[22])
+    k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16])
+    f = plant.Forces(p[17], p[18], p[19], p[20], p[21])
     return plant.rk4(g, k, assembly, f, q2, q5, v2, v5, time, t2, t5, h, substeps)
 
 
@@ -52,7 +52,7 @@ def _model_digest() -> str:
     return hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()[:16]
 
 
-assert (_N_GEOMETRY, _N_INERTIA, len(plant.Forces._fields)) == (5, 13, 5), "update _rk4_packed's unpacking"
+assert (_N_GEOMETRY, _N_INERTIA, len(plant.Forces._fields)) == (5, 12, 5), "update _rk4_packed's unpacking"
 _rk4_packed.__qualname__ = f"_rk4_packed_{_model_digest()}"
 # Compiled (or loaded from the cache) now, at import, not in the first step of a run.
 rk4_packed = numba.njit(

@@ -2,7 +2,9 @@
 
 Shared by the daemon's loop, the offline simulation and `replay --rerun`, so
 all three compute the same torque from the same measured angles. Everything
-per cycle is preallocated here; `compute` allocates nothing it can reuse.
+per cycle is preallocated here; `compute` allocates nothing it can reuse, and
+binds the methods it calls once (a bound-method lookup per call is a tenth of
+a microsecond each, in a step of a few).
 """
 from __future__ import annotations
 
@@ -26,6 +28,18 @@ class ControlStep:
         self.state, self.ref, self.out = JointState(), JointReference(), ControlOutput()
         self.x = self.y = 0.0
         self.saturated = 0
+        self._observe2, self._observe5 = self.observer2.update, self.observer5.update
+        self._links = self.assembly.update
+        self._law, self._applied = controller.update, controller.torque_applied
+
+    @property
+    def trajectory(self) -> JointTrajectory:
+        return self._trajectory
+
+    @trajectory.setter
+    def trajectory(self, trajectory: JointTrajectory) -> None:
+        """The daemon switches from the approach to the path by assigning it (filters keep their state)."""
+        self._trajectory, self._reference = trajectory, trajectory.reference
 
     def reset(self, trajectory: JointTrajectory | None = None) -> None:
         """Start over (a new run, or a new trajectory segment) with fresh filters."""
@@ -38,19 +52,22 @@ class ControlStep:
 
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
-        ref = self.trajectory.reference(t, self.ref)
+        ref = self._reference(t, self.ref)
         state = self.state
         state.th2, state.th5 = th2, th5
-        state.w2 = self.observer2.update(th2, ref.a2)
-        state.w5 = self.observer5.update(th5, ref.a5)
-        links = state.links = self.assembly.update(th2, th5)
+        state.w2 = self._observe2(th2, ref.a2)
+        state.w5 = self._observe5(th5, ref.a5)
+        links = state.links = self._links(th2, th5)
         self.x, self.y = links.px, links.py
-        out = self.controller.update(state, ref, self.out)
+        out = self._law(state, ref, self.out)
         limit, saturated = self.torque_limit_nm, 0
-        if not -limit <= out.tau2 <= limit:
-            out.tau2, saturated = (limit if out.tau2 > 0 else -limit), SATURATED_2
-        if not -limit <= out.tau5 <= limit:
-            out.tau5, saturated = (limit if out.tau5 > 0 else -limit), saturated | SATURATED_5
+        tau2, tau5 = out.tau2, out.tau5
+        if not -limit <= tau2 <= limit:
+            out.tau2 = tau2 = limit if tau2 > 0 else -limit
+            saturated = SATURATED_2
+        if not -limit <= tau5 <= limit:
+            out.tau5 = tau5 = limit if tau5 > 0 else -limit
+            saturated |= SATURATED_5
         self.saturated = saturated
-        self.controller.torque_applied(out.tau2, out.tau5)
+        self._applied(tau2, tau5)
         return out

@@ -185,6 +185,7 @@ class SampledTrajectory:
     def __init__(self, trajectory: JointTrajectory, dt: float, ramp_cycles: int, period_cycles: int):
         self.trajectory, self.path, self.dt = trajectory, trajectory.path, dt
         self.ramp_cycles, self.period_cycles = ramp_cycles, period_cycles
+        self.off_grid = 1e-9 * dt     # |t - k·dt| beyond which t is computed live
         ref, names = JointReference(), JointReference.__slots__
         self.table = []
         for k in range(ramp_cycles + period_cycles):
@@ -192,11 +193,13 @@ class SampledTrajectory:
             self.table.append(tuple(getattr(ref, name) for name in names))
 
     def reference(self, t, out: JointReference) -> JointReference:
-        k = round(t / self.dt)
-        if k < 0 or abs(k * self.dt - t) > 1e-9 * self.dt:
+        dt = self.dt
+        k = round(t / dt)
+        if k < 0 or abs(k * dt - t) > self.off_grid:
             return self.trajectory.reference(t, out)
-        if k >= self.ramp_cycles:
-            k = self.ramp_cycles + (k - self.ramp_cycles) % self.period_cycles
+        ramp = self.ramp_cycles
+        if k >= ramp:
+            k = ramp + (k - ramp) % self.period_cycles
         out.th2, out.th5, out.w2, out.w5, out.a2, out.a5, out.x, out.y = self.table[k]
         return out
 

@@ -21,6 +21,9 @@ class ComputedTorque:
 
     def __init__(self, robot: FiveBar, gains: CTCGains):
         self.robot, self.gains = robot, gains
+        lam = gains.lambda_per_s
+        self.kd, self.kp = 2.0 * lam, lam * lam      # critically damped error dynamics
+        self.mass_and_bias = robot.mass_and_bias_at
 
     def reset(self) -> None:
         pass
@@ -29,12 +32,11 @@ class ComputedTorque:
         pass
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
-        lam = self.gains.lambda_per_s
-        e2, e5 = state.th2 - ref.th2, state.th5 - ref.th5
-        ed2, ed5 = state.w2 - ref.w2, state.w5 - ref.w5
-        n2 = ref.a2 - 2.0 * lam * ed2 - lam * lam * e2
-        n5 = ref.a5 - 2.0 * lam * ed5 - lam * lam * e5
-        m11, m12, m22, h2, h5 = self.robot.mass_and_bias_at(state.links, state.w2, state.w5)
+        kd, kp = self.kd, self.kp
+        w2, w5 = state.w2, state.w5
+        n2 = ref.a2 - kd * (w2 - ref.w2) - kp * (state.th2 - ref.th2)
+        n5 = ref.a5 - kd * (w5 - ref.w5) - kp * (state.th5 - ref.th5)
+        m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
         out.tau2 = out.tau_hat2 = m11 * n2 + m12 * n5 + h2
         out.tau5 = out.tau_hat5 = m12 * n2 + m22 * n5 + h5
         return out

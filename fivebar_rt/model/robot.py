@@ -6,6 +6,7 @@ the parameters as plain float tuples so each call avoids attribute lookups.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 from . import dynamics, kinematics
@@ -23,6 +24,9 @@ class FiveBar:
         self.inertia = dynamics.lumped(p)
         self.assembly = _ASSEMBLY_SIGN[p.assembly_mode]
         self.working_sides = WORKING_MODE_SIDES[p.working_mode]
+        # mass_and_bias_at(links, w2, w5): `mass_and_bias` for an already computed link state (the
+        # control step computes it once). A partial, not a method: the laws call it every cycle.
+        self.mass_and_bias_at = functools.partial(dynamics.mass_and_bias, self.geometry, self.inertia)
 
     @classmethod
     def table1(cls) -> "FiveBar":
@@ -63,9 +67,6 @@ class FiveBar:
         ls = kinematics.link_state(self.geometry, th2, th5, assembly or self.assembly)
         return dynamics.mass_and_bias(self.geometry, self.inertia, ls, w2, w5)
 
-    def mass_and_bias_at(self, links: kinematics.LinkState, w2, w5):
-        """`mass_and_bias` for an already computed link state (the loop computes it once)."""
-        return dynamics.mass_and_bias(self.geometry, self.inertia, links, w2, w5)
 
     def forward_dynamics(self, th2, th5, w2, w5, t2, t5, assembly=None):
         """(a2, a5): motor angular accelerations (rad/s²) under torques (N·m)."""

@@ -32,19 +32,18 @@ for _fn in (kinematics.passive_joint, kinematics.link_state, kinematics._from_po
             dynamics.mass_and_bias, dynamics.accelerations, plant.motor_accelerations, plant.rk4):
     register_jitable(_fn)
 
-_N_GEOMETRY, _N_INERTIA = len(kinematics.Geometry._fields), len(dynamics.Inertia._fields)
+
+def pack(robot: FiveBar, forces: plant.Forces, h: float, substeps: int) -> np.ndarray:
+    """The float array `rk4_packed` reads: geometry, inertia, forces in field order, then the
+    assembly mode, the RK4 step h (s) and the sub-steps per call."""
+    return np.array([*robot.geometry, *robot.inertia, *forces, robot.assembly, h, substeps], dtype=np.float64)
 
 
-def pack(robot: FiveBar, forces: plant.Forces) -> np.ndarray:
-    """The float array `rk4_packed` reads: geometry, inertia, forces, in field order."""
-    return np.array([*robot.geometry, *robot.inertia, *forces], dtype=np.float64)
-
-
-def _rk4_packed(p, assembly, q2, q5, v2, v5, time, t2, t5, h, substeps):
+def _rk4_packed(p, q2, q5, v2, v5, time, t2, t5):
     g = kinematics.Geometry(p[0], p[1], p[2], p[3], p[4])
     k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16])
     f = plant.Forces(p[17], p[18], p[19], p[20], p[21])
-    return plant.rk4(g, k, assembly, f, q2, q5, v2, v5, time, t2, t5, h, substeps)
+    return plant.rk4(g, k, int(p[22]), f, q2, q5, v2, v5, time, t2, t5, p[23], int(p[24]))
 
 
 def _model_digest() -> str:
@@ -52,9 +51,10 @@ def _model_digest() -> str:
     return hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()[:16]
 
 
-assert (_N_GEOMETRY, _N_INERTIA, len(plant.Forces._fields)) == (5, 12, 5), "update _rk4_packed's unpacking"
+assert tuple(len(t._fields) for t in (kinematics.Geometry, dynamics.Inertia, plant.Forces)) == (5, 12, 5), \
+    "the fields changed: update pack and _rk4_packed"
 _rk4_packed.__qualname__ = f"_rk4_packed_{_model_digest()}"
 # Compiled (or loaded from the cache) now, at import, not in the first step of a run.
 rk4_packed = numba.njit(
-    "UniTuple(float64, 5)(float64[::1], int64, float64, float64, float64, float64, float64, float64, float64, "
-    "float64, int64)", cache=True)(_rk4_packed)
+    "UniTuple(float64, 5)(float64[::1], float64, float64, float64, float64, float64, float64, float64)",
+    cache=True)(_rk4_packed)

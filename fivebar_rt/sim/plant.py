@@ -106,21 +106,20 @@ class Plant:
         self.compiled = compiled_available() if compiled is None else compiled
         if self.compiled:
             from . import compiled as fast
-            self._fast, self._packed = fast.rk4_packed, fast.pack(self.robot, self.forces)
+            self._fast = fast.rk4_packed
+            self._packed = fast.pack(self.robot, self.forces, dt / self.substeps, self.substeps)
 
     def step(self, t2_nm: float, t5_nm: float) -> None:
         limit = self.torque_limit_nm
-        t2 = min(max(t2_nm, -limit), limit)
-        t5 = min(max(t5_nm, -limit), limit)
+        t2 = limit if t2_nm > limit else -limit if t2_nm < -limit else t2_nm
+        t5 = limit if t5_nm > limit else -limit if t5_nm < -limit else t5_nm
         self.tau2, self.tau5 = t2, t5
-        h = self.dt / self.substeps
         if self.compiled:
-            state = self._fast(self._packed, self.robot.assembly, self.th2, self.th5, self.w2, self.w5, self.time,
-                               t2, t5, h, self.substeps)
+            state = self._fast(self._packed, self.th2, self.th5, self.w2, self.w5, self.time, t2, t5)
         else:
             r = self.robot
             state = rk4(r.geometry, r.inertia, r.assembly, self.forces, self.th2, self.th5, self.w2, self.w5,
-                        self.time, t2, t5, h, self.substeps)
+                        self.time, t2, t5, self.dt / self.substeps, self.substeps)
         self.th2, self.th5, self.w2, self.w5, self.time = state
 
     def encoder_angles(self):

@@ -44,7 +44,7 @@ from fivebar_rt import __version__  # noqa: E402
 from fivebar_rt.config import CONFIG_DIR  # noqa: E402
 from fivebar_rt.control.build import load_controllers  # noqa: E402
 from fivebar_rt.log import CYCLE_FIELD_NAMES, DirectLogWriter, Phase, phase_flags  # noqa: E402
-from fivebar_rt.model import load_robot_config  # noqa: E402
+from fivebar_rt.model import FiveBar, load_robot_config  # noqa: E402
 from fivebar_rt.scenario import named_scenario, with_changes  # noqa: E402
 from fivebar_rt.simulate import log_config, simulate  # noqa: E402
 
@@ -71,6 +71,7 @@ def make_logs(directory: Path, minutes: float, hours: float, regen: bool) -> tup
         return short, long
     directory.mkdir(parents=True, exist_ok=True)
     robot = load_robot_config(CONFIG_DIR / "robot.yaml")
+    model = FiveBar(robot.robot)
     controllers = load_controllers(CONFIG_DIR / "controllers.yaml")
     scenario = with_changes(named_scenario(SCENARIO), duration_s=minutes * 60.0)
     t0 = time.perf_counter()
@@ -89,7 +90,8 @@ def make_logs(directory: Path, minutes: float, hours: float, regen: bool) -> tup
         meta = {"version": __version__, "host": platform.node(), "rate_hz": f"{1.0 / dt:g}", "controller": "fsmc",
                 "scenario": SCENARIO, "source": "benchmarks/bench_replay.py"}
         t0 = time.perf_counter()
-        with DirectLogWriter(path, config, meta, 1.0 / dt, overwrite=True) as w:
+        linkage = (model.geometry, model.assembly)   # /fivebar/scene at its default rate, as the daemon writes
+        with DirectLogWriter(path, config, meta, 1.0 / dt, overwrite=True, linkage=linkage) as w:
             w.event(0, 0.0, "state", "tracking circle")
             k = 0
             while k < total:           # the run, repeated end to end with cycle and t continued

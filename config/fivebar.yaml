@@ -44,7 +44,10 @@ safety:
 
 log:
   path: null                     # MCAP file; null: no log. strftime fields: /var/log/fivebar_rt/run-%Y%m%d-%H%M%S.mcap
-  flush_interval_s: 1.0
+  flush_interval_s: 1.0          # a crash loses at most this much
+  rotate_mb: null                # start a new part (run.001.mcap, ...) past this size (MB); null: never
+  rotate_s: null                 # ... or past this much logged time (s); null: never
+  scene_hz: 20.0                 # /fivebar/scene (the linkage for Foxglove's 3D panel) rate; 0: none
 
 sim:                             # only for `run --sim` and `simdrive`: the simulated robot
   plant: {}                      # e.g. {mass_scale: 1.2, inertia_scale: 1.2, coulomb_nm: 0.05}

@@ -9,6 +9,7 @@ from typing import Any
 from .config import ConfigError, checked, from_mapping, load_yaml, positive
 from .control.build import ControllerName, ControllersConfig, load_controllers
 from .fieldbus import AxisConfig, DriveProfile, check_bus_config, load_profile
+from .log import LogSettings
 from .model import RobotConfig, load_robot_config
 from .ops.protocol import DEFAULT_SOCKET
 from .safety import SafetyConfig
@@ -46,9 +47,12 @@ class TrajectoryConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class LogConfig:
+class LogConfig(LogSettings):
+    """`log:`: the file (strftime fields allowed; null: no log) and the writer's settings."""
     path: str | None = None
-    flush_interval_s: float = checked(1.0, positive, "a positive interval (s)")
+
+    def writer_settings(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(LogSettings)}
 
 
 @dataclass(frozen=True, kw_only=True)

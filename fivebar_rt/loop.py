@@ -478,8 +478,10 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
         axes = (config.axes.motor2, config.axes.motor5)
         if log_path:   # first: a log that cannot be written stops us before the drives are touched
             log_path = time.strftime(log_path)   # run-%Y%m%d-%H%M%S.mcap: one new file per start of the service
+            robot = FiveBar(config.robot.robot)
             log = LogWriter(log_path, config=config, metadata=log_metadata(config, sim),
-                            rate_hz=config.loop.rate_hz, flush_interval_s=config.log.flush_interval_s)
+                            rate_hz=config.loop.rate_hz, linkage=(robot.geometry, robot.assembly),
+                            **config.log.writer_settings())
             log.start()
         server, problem = open_control_socket(config, sim, socket_path, say)
         if problem:

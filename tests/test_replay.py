@@ -16,7 +16,7 @@ from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import load_controllers
 from fivebar_rt.log import (CYCLE_FIELD_NAMES, CYCLE_INDEX, DirectLogWriter, Flag, LogError, Phase, phase_of,
                             read_log)
-from fivebar_rt.model import load_robot_config
+from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.replay import (EXACT_TOL_NM, SUMMARY_FIELDS, load_log, rerun, run_config, summarize, summary_text,
                                task_error_m, tracking_metrics, what_if_columns)
 from fivebar_rt.scenario import named_scenario
@@ -217,6 +217,22 @@ def test_daemon_log_summary_equals_what_the_run_printed(daemon):
     assert set(s.timing) == {"wake_late_us", "wait_us", "compute_us", "cycle_us"}
     assert [e.kind for e in s.state_changes][-2:] == ["state", "state"]
     assert "stopping: duration reached" in summary_text(s)
+
+
+def test_daemon_log_draws_the_linkage_for_foxglove(daemon):
+    import json
+
+    from mcap.reader import make_reader
+    path, _ = daemon
+    log = load_log([path])
+    with open(path, "rb") as f:
+        scenes = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages() if c.topic == "/fivebar/scene"]
+    every = round(1000.0 / 20.0)                  # config/fivebar.yaml: log.scene_hz 20 at 1 kHz
+    assert len(scenes) == len(range(0, len(log), every))
+    last_tool = scenes[-1]["entities"][0]["lines"][0]["points"][2]
+    x, y, _, _ = FiveBar.table1().forward_kinematics(float(log["th2"][(len(log) - 1) // every * every]),
+                                                      float(log["th5"][(len(log) - 1) // every * every]))
+    assert (last_tool["x"], last_tool["y"]) == pytest.approx((x, y), abs=2e-5)
 
 
 def test_daemon_rerun_is_exact(daemon):

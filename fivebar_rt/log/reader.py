@@ -45,6 +45,7 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _REC = struct.Struct("<BQ")
 _CHUNK = struct.Struct("<QQQI")
+_RUN = 512   # at most this many cycle records compared per numpy call (a chunk holds thousands)
 _MSG = struct.Struct("<HIQQ")
 _MSG_HEAD = 9 + _MSG.size  # opcode + length + message fields before the data
 
@@ -364,11 +365,35 @@ class LogReader:
         if crc and zlib.crc32(data) != crc:
             raise _Bad("CRC mismatch")
         self._rep.chunks += 1
-        if self._fast_chunk(data):
-            return
-        n = len(data)
-        q = 0
+        self._records(data)
+
+    def _records(self, data: bytes) -> None:
+        """Every record of a decompressed chunk, in order. Runs of cycle messages (all the same size)
+        are viewed with numpy and kept once per chunk; anything else (events, scene updates) is
+        parsed one record at a time."""
+        n, q = len(data), 0
+        framed = self._framed
+        stride = 0 if framed is None else framed.itemsize
+        runs = []
+        window = _RUN
+        odd_next = False       # the record at q is known not to be a cycle message
         while q < n:
+            if stride and not odd_next and n - q >= stride:
+                view = np.frombuffer(data, dtype=framed, count=min((n - q) // stride, window), offset=q)
+                ok = (view["op"] == 5) & (view["len"] == stride - 9) & (view["ch"] == self._cycle_channel)
+                run = len(ok) if ok.all() else int(ok.argmin())
+                odd_next = run < len(ok)
+                # Other records (the scene at a few tens of Hz) come at a steady pace: look a little
+                # past where the last run ended, not through the whole chunk each time.
+                window = min(_RUN, 2 * window if not odd_next else max(16, run + run // 2 + 1))
+                if run:
+                    if self._pending:        # cycles that came the slow way, before this run
+                        runs.append(np.frombuffer(b"".join(self._pending), dtype=f"V{self._cycle_len}"))
+                        self._pending = []
+                    runs.append(view["payload"][:run])
+                    q += run * stride
+                    continue
+            odd_next = False
             if q + 9 > n:
                 raise _Bad("record header cut inside chunk")
             op, length = _REC.unpack_from(data, q)
@@ -378,21 +403,8 @@ class LogReader:
             if op in (3, 4, 5):
                 self._inner(op, data, q + 9, e)
             q = e
-
-    def _fast_chunk(self, data: bytes) -> bool:
-        """A chunk of nothing but cycle messages: view it with numpy, no loop."""
-        if self._framed is None:
-            return False
-        stride = self._framed.itemsize
-        if len(data) % stride:
-            return False
-        view = np.frombuffer(data, dtype=self._framed)
-        if not (np.all(view["op"] == 5) and np.all(view["len"] == stride - 9)
-                and np.all(view["ch"] == self._cycle_channel)):
-            return False
-        self._flush_pending()
-        self._cycle_parts.append(self._select(view["payload"]))
-        return True
+        if runs:
+            self._cycle_parts.append(self._select(np.concatenate(runs) if len(runs) > 1 else runs[0]))
 
     def _inner(self, op: int, buf, pos: int, end: int) -> None:
         if op == 5:

@@ -56,9 +56,25 @@ from .record import (
     EVENT_SCHEMA,
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
+    CYCLE_INDEX,
+    CYCLE_OFFSETS,
     FORMAT,
     encode_event,
 )
+from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
+
+
+def _field_reader(*names: str) -> struct.Struct:
+    """Unpacks the named float64 fields (in record order) from one CDR cycle record."""
+    fmt, at = "<", 0
+    for name in names:
+        offset = CYCLE_OFFSETS[CYCLE_INDEX[name]]
+        fmt += "x" * (offset - at) + "d"
+        at = offset + 8
+    return struct.Struct(fmt)
+
+
+_SCENE_FIELDS = _field_reader("th2", "th5", "x_ref", "y_ref")
 
 
 def _package_version() -> str:
@@ -99,6 +115,7 @@ class LogSettings:
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_kib: int = checked(1024, lambda v: v >= 16, "at least 16 KiB")
     fsync: bool = False
+    scene_hz: float = checked(20.0, lambda v: v >= 0, "a rate ≥ 0 (Hz) for /fivebar/scene; 0: no scene channel")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
@@ -158,8 +175,11 @@ class McapSink:
     """
 
     def __init__(self, path, *, config_yaml: bytes, metadata: Mapping[str, str], rate_hz: float,
-                 settings: LogSettings, run_id: str, overwrite: bool = False):
+                 settings: LogSettings, run_id: str, overwrite: bool = False, linkage=None):
         self.base = Path(path)
+        # (Geometry, assembly sign): draw /fivebar/scene every `_scene_every` cycles from the records' angles
+        self.linkage = linkage if settings.scene_hz > 0 else None
+        self._scene_every = max(1, round(rate_hz / settings.scene_hz)) if self.linkage else 0
         self.settings = settings
         self.config_yaml = config_yaml
         self.user_metadata = {str(k): str(v) for k, v in metadata.items()}
@@ -209,6 +229,10 @@ class McapSink:
         self.cycle_channel = w.register_channel(CYCLE_TOPIC, "cdr", sid)
         sid = w.register_schema(EVENT_SCHEMA_NAME, "ros2msg", EVENT_SCHEMA.encode())
         self.event_channel = w.register_channel(EVENT_TOPIC, "cdr", sid)
+        if self.linkage:
+            sid = w.register_schema(SCENE_SCHEMA_NAME, "jsonschema", SCENE_SCHEMA)
+            self.scene_channel = w.register_channel(SCENE_TOPIC, "json", sid)
+            self._scenes = 0
         now = time.time_ns()
         meta = {
             "version": __version__,
@@ -288,12 +312,22 @@ class McapSink:
             self._open_part()
         ns = self._log_time(t)
         self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
+        if self._scene_every and cycle % self._scene_every == 0:
+            self._scene(data, ns)
         if self._part_first is None:
             self._part_first = (cycle, t)
         self._part_last = (cycle, t)
         self._part_cycles += 1
         self.cycles_total += 1
         self._dirty = True
+
+    def _scene(self, data: bytes, ns: int) -> None:
+        th2, th5, x_ref, y_ref = _SCENE_FIELDS.unpack_from(data, 0)
+        points = linkage_points(*self.linkage, th2, th5)
+        if points is not None:
+            self._writer.add_message(self.scene_channel, ns, scene_update(ns, points, x_ref, y_ref), ns,
+                                     self._scenes & 0xFFFFFFFF)
+            self._scenes += 1
 
     def event(self, cycle: int, t: float, kind: str, text: str, code: int = 0) -> None:
         ns = self._log_time(t)
@@ -376,11 +410,14 @@ class LogWriter:
                  flush_interval_s: float = 1.0, rotate_mb: float | None = None,
                  rotate_s: float | None = None, capacity: int = 16384, *,
                  compression: str = "zstd", chunk_kib: int = 1024, fsync: bool = False,
-                 overwrite: bool = False, cpu_affinity=None, start_timeout_s: float = 20.0):
+                 scene_hz: float = 20.0, linkage=None, overwrite: bool = False, cpu_affinity=None,
+                 start_timeout_s: float = 20.0):
         self.settings = _checked_settings("LogWriter", rate_hz, flush_interval_s=flush_interval_s,
                                           rotate_mb=rotate_mb, rotate_s=rotate_s, capacity=capacity,
-                                          compression=compression, chunk_kib=chunk_kib, fsync=fsync)
+                                          compression=compression, chunk_kib=chunk_kib, fsync=fsync,
+                                          scene_hz=scene_hz)
         self.path = Path(path)
+        self.linkage = linkage
         self._config_yaml = config_yaml(config)
         self._metadata = {str(k): str(v) for k, v in dict(metadata or {}).items()}
         self.rate_hz = float(rate_hz)
@@ -427,7 +464,7 @@ class LogWriter:
             path=str(self.path), config_yaml=self._config_yaml, metadata=self._metadata,
             rate_hz=self.rate_hz, settings=dataclasses.asdict(self.settings), run_id=self.run_id,
             overwrite=self.overwrite, capacity=self._capacity, parent_pid=os.getpid(),
-            cpu_affinity=self.cpu_affinity,
+            cpu_affinity=self.cpu_affinity, linkage=self.linkage,
         )
         params["shm_name"] = shm.name
         # A fresh interpreter (exec, as multiprocessing's 'spawn' does, so safe in a
@@ -676,7 +713,7 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
     settings = LogSettings(**params["settings"])
     sink = McapSink(params["path"], config_yaml=params["config_yaml"], metadata=params["metadata"],
                     rate_hz=params["rate_hz"], settings=settings, run_id=params["run_id"],
-                    overwrite=params["overwrite"])
+                    overwrite=params["overwrite"], linkage=params["linkage"])
     try:
         sink.open()
     except (LogError, OSError) as exc:
@@ -764,17 +801,18 @@ class DirectLogWriter:
                  flush_interval_s: float = 1.0, rotate_mb: float | None = None,
                  rotate_s: float | None = None, capacity: int = 16384, *,
                  compression: str = "zstd", chunk_kib: int = 1024, fsync: bool = False,
-                 overwrite: bool = False, **_ignored):
+                 scene_hz: float = 20.0, linkage=None, overwrite: bool = False, **_ignored):
         self.settings = _checked_settings("DirectLogWriter", rate_hz, flush_interval_s=flush_interval_s,
                                           rotate_mb=rotate_mb, rotate_s=rotate_s, capacity=capacity,
-                                          compression=compression, chunk_kib=chunk_kib, fsync=fsync)
+                                          compression=compression, chunk_kib=chunk_kib, fsync=fsync,
+                                          scene_hz=scene_hz)
         self.path = Path(path)
         self.rate_hz = float(rate_hz)
         self.run_id = uuid.uuid4().hex
         self._sink = McapSink(path, config_yaml=config_yaml(config),
                               metadata={str(k): str(v) for k, v in dict(metadata or {}).items()},
                               rate_hz=rate_hz, settings=self.settings, run_id=self.run_id,
-                              overwrite=overwrite)
+                              overwrite=overwrite, linkage=linkage)
         self._started = False
         self._closed = False
         self._pack = CYCLE_STRUCT.pack

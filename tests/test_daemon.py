@@ -280,3 +280,32 @@ def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
     assert outcome.exit_code == FaultClass.TIMING == 13
     assert daemon.stop_started_cycle - daemon.motion_start_cycle <= 5 + 2
     assert all(s in STOPPED_STATES for s in master.states())
+
+
+def test_the_log_section_of_the_config_reaches_the_writer(tmp_path):
+    """rotate_s and scene_hz from `log:` shape the daemon's files (they were once silently dropped)."""
+    from fivebar_rt.log import log_parts, read_log
+    from fivebar_rt.loop import run
+
+    loop = dataclasses.replace(CONFIG.loop, rt_priority=None, cpus=None, lock_memory=False)
+    safety = dataclasses.replace(CONFIG.safety, overrun_streak=10_000)
+    log = dataclasses.replace(CONFIG.log, rotate_s=0.5, scene_hz=0.0)
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        outcome, _ = run(CONFIG.replace(loop=loop, safety=safety, log=log), sim=True, duration_s=1.2,
+                         log_path=str(tmp_path / "run.mcap"), out=lambda text: None, socket_path=None)
+    finally:
+        for s, handler in saved.items():
+            signal.signal(s, handler)
+    assert outcome.exit_code == 0, outcome.reason
+    parts = log_parts(tmp_path / "run.mcap")
+    assert len(parts) == len(list(tmp_path.glob("run*.mcap")))
+    logged = read_log(tmp_path / "run.mcap", all_parts=True, strict=True)
+    t = logged["t"]
+    # a new part each time a record's t is 0.5 s past its part's first (the approach has t < 0)
+    assert len(parts) == int((t[-1] - t[0]) // 0.5) + 1 >= 5
+    for part in parts[:-1]:
+        span = read_log(part, strict=True)["t"]
+        assert 0.49 <= span[-1] - span[0] < 0.5
+    assert logged.salvage.cycle_gaps == 0 and len(logged) == logged["cycle"][-1] + 1
+    assert "/fivebar/scene" not in (tmp_path / "run.mcap").read_bytes().decode("latin-1")

@@ -7,6 +7,7 @@
     .venv/bin/python benchmarks/bench_log.py read --minutes 10     # read_log speed, and salvage of a cut copy
     .venv/bin/python benchmarks/bench_log.py wake --seconds 120     # wake lateness, logging on vs off, same run
     .venv/bin/python benchmarks/bench_log.py wake --seconds 120 --aa   # the same with no records at all: noise floor
+    .venv/bin/python benchmarks/bench_log.py daemon --rounds 5 --seconds 30   # the daemon, log off/on alternating
     .venv/bin/python benchmarks/bench_log.py all
 
 The signals are realistic, not constant: smooth joint references (incommensurate
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import datetime
 import gc
 import json
@@ -611,10 +613,73 @@ def bench_wake(args) -> dict:
     return result
 
 
+def bench_daemon(args) -> dict:
+    """The daemon itself (`run --sim`, 1 kHz), rounds alternating without and with its LogWriter.
+
+    Each round boots the simulated drives and tracks for `seconds`; rounds go off, on, off, on, ...
+    so the machine's drift hits both alike. Reported per round: wake lateness (the issue's figure),
+    the log hand-off on the loop's thread (`log` in the daemon's timing), drops and file size.
+    The on − off difference of p99 is taken per adjacent pair; off − off of consecutive off rounds
+    is the A/A control (the noise floor of the comparison on this machine)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_loop import daemon_case
+
+    from fivebar_rt.config import CONFIG_DIR
+    from fivebar_rt.daemon_config import load_daemon_config
+    from fivebar_rt.model import FiveBar
+    from fivebar_rt.rt import apply_realtime
+
+    config = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
+    config = config.replace(safety=dataclasses.replace(config.safety, overrun_streak=10**9))
+    applied = apply_realtime(config.loop.rt_priority, config.loop.cpus, config.loop.lock_memory) or ["all applied"]
+    robot = FiveBar(config.robot.robot)
+    directory = Path(args.out or tempfile.mkdtemp(prefix="bench_log_daemon_"))
+    rounds = []
+    for k in range(2 * args.rounds):
+        logging = k % 2 == 1
+        log = None
+        if logging:   # as `run` does: the logger is not pinned with the loop, and runs SCHED_OTHER
+            log = LogWriter(directory / f"round{k}.mcap", config, {}, config.loop.rate_hz,
+                            linkage=(robot.geometry, robot.assembly), cpu_affinity=range(os.cpu_count()),
+                            **config.log.writer_settings())
+            log.start()
+        try:
+            daemon, outcome = daemon_case(config, args.seconds, True, log=log)
+        finally:
+            if log is not None:
+                log.close()
+        s = daemon.stats.summary()
+        row = {"logging": logging, "ended": outcome.reason, "cycles": s["cycles"],
+               "wake_late_us": {q: round(s["wake_late"][q] / 1e3, 1) for q in ("median", "p99", "p999", "max")},
+               "missed_deadlines": daemon.clock.missed}
+        if logging:
+            size = sum(p.stat().st_size for p in log.paths)
+            row.update({"log_handoff_us": {q: round(s["log"][q] / 1e3, 2) for q in ("median", "p99", "p999", "max")},
+                        "dropped": log.dropped, "cycles_in_file": len(read_log(log.paths[0], all_parts=True)),
+                        "MB_per_h": round(size / (s["cycles"] / config.loop.rate_hz) * 3600 / 1e6, 1)})
+            if not args.keep:
+                for p in log.paths:
+                    p.unlink()
+        rounds.append(row)
+        print(f"round {k}: logging {'on ' if logging else 'off'} wake p99 {row['wake_late_us']['p99']} µs"
+              + (f", hand-off p99 {row['log_handoff_us']['p99']} µs, dropped {row['dropped']}" if logging else ""),
+              file=sys.stderr)
+    p99 = [r["wake_late_us"]["p99"] for r in rounds]
+    on_off = [p99[k + 1] - p99[k] for k in range(0, len(p99), 2)]
+    off_off = [p99[k + 2] - p99[k] for k in range(0, len(p99) - 2, 2)]
+    handoff = [r["log_handoff_us"]["p99"] for r in rounds if r["logging"]]
+    return {"seconds_per_round": args.seconds, "pairs": args.rounds, "applied": applied,
+            "p99_on_minus_off_us": on_off, "median_on_minus_off_us": round(float(np.median(on_off)), 1),
+            "p99_off_minus_off_us (A/A)": off_off,
+            "median_off_minus_off_us (A/A)": round(float(np.median(off_off)), 1) if off_off else None,
+            "log_handoff_p99_us_per_round": handoff, "median_log_handoff_p99_us": round(float(np.median(handoff)), 2),
+            "dropped_total": sum(r.get("dropped", 0) for r in rounds), "rounds": rounds}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["encoding", "rt", "cold", "fast", "read", "wake", "all"])
-    p.add_argument("--seconds", type=float, default=None, help="run length (encoding: 60, rt: 60, wake: 120)")
+    p.add_argument("what", choices=["encoding", "rt", "cold", "fast", "read", "wake", "daemon", "all"])
+    p.add_argument("--seconds", type=float, default=None, help="run length (encoding: 60, rt: 60, wake: 120, daemon: 30 per round)")
     p.add_argument("--minutes", type=float, default=10.0, help="fast, read: minutes of records")
     p.add_argument("--speed", type=float, default=5.0, help="fast: multiple of real time")
     p.add_argument("--block", type=float, default=2.0, help="wake: seconds per on/off block")
@@ -622,6 +687,7 @@ def main(argv=None) -> int:
                    help="wake: control run, no records in either block (the noise floor of the comparison)")
     p.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin loop and logger to CPUs")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rounds", type=int, default=5, help="daemon: pairs of rounds, logging off then on")
     p.add_argument("--out", help="directory for the files (default: a temporary one)")
     p.add_argument("--keep", action="store_true", help="keep the rt/fast files")
     p.add_argument("--json", help="also write the results to this file")
@@ -631,14 +697,14 @@ def main(argv=None) -> int:
               "host": socket.gethostname(), "cpus": os.cpu_count(), "machine": platform.platform(),
               "python": platform.python_version(), "cpu": _cpu_model()}
     results = {"header": header}
-    defaults = {"encoding": 60.0, "rt": 60.0, "wake": 120.0, "cold": 15.0}
+    defaults = {"encoding": 60.0, "rt": 60.0, "wake": 120.0, "cold": 15.0, "daemon": 30.0}
     for what in (["encoding", "rt", "cold", "fast", "read", "wake"] if args.what == "all" else [args.what]):
         sub = argparse.Namespace(**vars(args))
         if sub.seconds is None:
             sub.seconds = defaults.get(what, 60.0)
         print(f"== {what}", file=sys.stderr)
         results[what] = {"encoding": bench_encoding, "rt": bench_rt, "cold": bench_cold, "fast": bench_fast,
-                         "read": bench_read, "wake": bench_wake}[what](sub)
+                         "read": bench_read, "wake": bench_wake, "daemon": bench_daemon}[what](sub)
         _show(what, results[what])
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -30,7 +30,8 @@ from fivebar_rt.rt import apply_realtime, measure_wake_lateness
 DOC = Path(__file__).resolve().parent.parent / "docs" / "loop-timing.md"
 
 
-def daemon_case(config, seconds: float, drives_on_loop_thread: bool):
+def daemon_case(config, seconds: float, drives_on_loop_thread: bool, log=None):
+    """Boot simulated drives, run the daemon for `seconds` of tracking (logging to `log` if given)."""
     period = 1.0 / config.loop.rate_hz
     bus, drives = simulated_drives(config, None, period)
     master = Master(bus, config.profile, (config.axes.motor2, config.axes.motor5), period,
@@ -41,7 +42,7 @@ def daemon_case(config, seconds: float, drives_on_loop_thread: bool):
         master.start()
         if drives_on_loop_thread:
             drives.stop_thread()
-        daemon = Daemon(config, master, duration_s=seconds, out=lambda text: None)
+        daemon = Daemon(config, master, duration_s=seconds, log=log, out=lambda text: None)
         outcome = daemon.run()
         return daemon, outcome
     finally:

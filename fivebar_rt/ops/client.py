@@ -137,7 +137,7 @@ def format_status(s: dict) -> str:
         f"timing:      µs over the last {t.get('window_cycles')} cycles",
         "               metric       median      p99      max",
     ]
-    for metric in ("wake_late", "wait", "compute", "total"):
+    for metric in ("wake_late", "wait", "compute", "total") + (("log",) if s.get("log") else ()):
         m = t.get(metric, {})
         lines.append(f"               {metric:<10} {_f(m.get('median'), '8.1f'):>8} {_f(m.get('p99'), '8.1f'):>8} "
                      f"{_f(m.get('max'), '8.1f'):>8}")

@@ -24,12 +24,13 @@ class EstimatorConfig:
 
 class VelocityObserver:
     """One axis. `update(angle, accel_ff)` returns the estimated speed (rad/s)."""
-    __slots__ = ("dt", "alpha", "beta", "angle", "speed", "primed")
+    __slots__ = ("dt", "alpha", "beta", "half_dt2", "angle", "speed", "primed")
 
     def __init__(self, dt: float, bandwidth_hz: float):
         # Nyquist caps the useful bandwidth; at long periods use a fifth of the sample rate.
         pole = math.exp(-2.0 * math.pi * min(bandwidth_hz, 0.2 / dt) * dt)
         self.dt, self.alpha, self.beta = dt, 1.0 - pole * pole, (1.0 - pole) ** 2
+        self.half_dt2 = 0.5 * dt * dt
         self.reset()
 
     def reset(self, angle: float = 0.0, speed: float = 0.0) -> None:
@@ -38,9 +39,9 @@ class VelocityObserver:
     def update(self, measured: float, accel_ff: float = 0.0) -> float:
         if not self.primed:
             self.angle, self.primed = measured, True
-        dt = self.dt
-        predicted = self.angle + dt * self.speed + 0.5 * dt * dt * accel_ff
+        dt, speed = self.dt, self.speed
+        predicted = self.angle + dt * speed + self.half_dt2 * accel_ff
         residual = measured - predicted
         self.angle = predicted + self.alpha * residual
-        self.speed += dt * accel_ff + self.beta * residual / dt
-        return self.speed
+        self.speed = speed = speed + (dt * accel_ff + self.beta * residual / dt)
+        return speed

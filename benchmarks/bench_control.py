@@ -1,4 +1,4 @@
-"""Cost of one control step (estimate + reference + law, no I/O) and of offline simulation.
+"""Cost of one control step (estimate + reference + law, no I/O).
 
     .venv/bin/python benchmarks/bench_control.py [--samples 20000] [--no-write]
 
@@ -6,7 +6,8 @@ Reports median and p99 per call, next to baselines measured in the same run
 (the machine is shared and noisy: the ratios matter more than the absolutes):
 a bare Python call doing 60 float multiply-adds, and numpy's 2×2 solve, which
 is what a numpy implementation of the law would pay at least twice per cycle.
-Writes docs/performance.md unless --no-write.
+Writes docs/performance.md up to its "Offline simulation speed" section, which
+benchmarks/bench_sim.py writes, unless --no-write.
 """
 from __future__ import annotations
 
@@ -22,15 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from fivebar_rt.config import CONFIG_DIR
+from fivebar_rt.control.base import JointReference
 from fivebar_rt.control.build import build_controller, load_controllers
 from fivebar_rt.control.fuzzy import paper_fuzzy
 from fivebar_rt.cycle import ControlStep
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.scenario import named_scenario
-from fivebar_rt.simulate import simulate
 from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "performance.md"
+SIM_SECTION = "## Offline simulation speed"     # bench_sim.py's part of the page, kept as it is
 
 
 def timed(fn, samples):
@@ -68,31 +70,36 @@ def main(argv=None):
     rows.append(("baseline: numpy.linalg.solve of one 2×2", *timed(lambda i: np.linalg.solve(m, v), args.samples)))
     surface = paper_fuzzy().surface()
     rows.append(("fuzzy fast path (one axis)", *timed(lambda i: surface(0.3 * math.sin(i), 0.2), args.samples)))
+    th2, th5 = robot.inverse_kinematics(0.2, 0.37)
+    step = ControlStep(robot, build_controller("ctc", robot, controllers, 0.001), joint_trajectory(robot, path, 0.001),
+                       0.001, controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
+    reference, ref = step.trajectory.reference, JointReference()
+    observe, track = step.observer2.update, step.assembly.update
+    links = robot.link_state(th2, th5)
+    rows += [
+        ("part: joint reference (SampledTrajectory)", *timed(lambda i: reference(i * 0.001, ref), args.samples)),
+        ("part: one velocity observer", *timed(lambda i: observe(th2 + 1e-5 * (i % 7), 0.1), args.samples)),
+        ("part: link state with assembly tracking", *timed(lambda i: track(th2 + 1e-5 * (i % 7), th5), args.samples)),
+        ("part: mass matrix and bias", *timed(lambda i: robot.mass_and_bias_at(links, 0.3, -0.2), args.samples)),
+    ]
     for name in ("ctc", "smc", "fsmc"):
         law = build_controller(name, robot, controllers, 0.001)
         step = ControlStep(robot, law, joint_trajectory(robot, path, 0.001), 0.001,
                            controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
-        th2, th5 = robot.inverse_kinematics(0.2, 0.37)
 
         def one(i, step=step):
             step.compute(i * 0.001, th2 + 1e-5 * (i % 7), th5 - 1e-5 * (i % 5))
         one(0)
         rows.append((f"control step, {name} (estimate + reference + law + limits)", *timed(one, args.samples)))
-    speeds = {}
-    for name in ("ctc", "smc", "fsmc"):
-        runs = [simulate(robot_config, controllers, named_scenario("fig5-circle-mismatch"), name).realtime_factor
-                for _ in range(3)]
-        speeds[name] = float(np.median(runs))
 
     base = rows[0][1]
     lines = ["| what | median (µs) | p99 (µs) | median / bare-Python baseline |", "|---|---|---|---|"]
     lines += [f"| {what} | {med:.2f} | {p99:.2f} | {med / base:.1f}× |" for what, med, p99 in rows]
-    sim = [f"| {n} | {s:.1f}× |" for n, s in speeds.items()]
     text = "\n".join(lines)
     print(text)
-    print("\n".join(["| offline simulation, fig5-circle-mismatch at 1 ms | real-time factor (median of 3) |",
-                     "|---|---|", *sim]))
     if not args.no_write:
+        old = DOC.read_text() if DOC.exists() else ""
+        kept = old[old.find(SIM_SECTION):] if SIM_SECTION in old else ""
         DOC.write_text("\n".join([
             "# Performance of the control path",
             "",
@@ -110,22 +117,14 @@ def main(argv=None):
             "",
             "Targets (issue 2): control step p99 ≤ 20 µs, fuzzy inference p99 ≤ 3 µs. The control step "
             "includes the joint reference (tabulated before the loop for a repeating path: "
-            "`trajectory.SampledTrajectory`), both speed "
-            "observers, the link state (passive angles, computed once and shared by the law, the logger and "
-            "the guard), the law and the torque limits. The p99 on this shared VM is dominated by "
-            "scheduling noise; compare it with the baseline's p99 of the same run.",
+            "`trajectory.SampledTrajectory`), both speed observers, the link state (passive angles, "
+            "computed once and shared by the law, the logger and the guard), the law and the torque limits. "
+            "The \"part\" rows time the shared pieces of a step alone (the mass matrix and bias with the "
+            "lumped constants of `model.dynamics.Inertia`); the rest of a step is the law's own arithmetic "
+            "and the calls between. The p99 on this shared VM is dominated by scheduling noise; "
+            "compare it with the baseline's p99 of the same run.",
             "",
-            "## Offline simulation speed",
-            "",
-            "| controller | real-time factor |", "|---|---|", *sim,
-            "",
-            "One process, pure Python: each 1 ms period runs the control step plus one RK4 step of the "
-            "plant (four evaluations of the full dynamics with the link state, ≈ 5 µs each). The issue's "
-            "target is ≥ 100×; this is below it. The cost is the interpreter, not the method: numpy is "
-            "slower per scalar evaluation, and a compiled plant (C or numba) was not done. The paper "
-            "benchmark runs its 648 cases in parallel processes instead (docs/paper-benchmark.md).",
-            "",
-        ]))
+        ]) + ("\n" + kept if kept else ""))
         print(f"wrote {DOC}")
 
 

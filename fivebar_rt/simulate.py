@@ -74,6 +74,7 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     (c_t, c_th2, c_th5, c_w2, c_w5, c_r2, c_r5, c_x, c_y, c_xr, c_yr,
      c_tau2, c_tau5, c_s2, c_s5, c_sd2, c_sd5, c_sat, c_wr2, c_wr5, c_ar2, c_ar5) = (columns[n] for n in RECORDED)
     state, ref = step.state, step.ref
+    encoder, compute, advance = plant.encoder_angles, step.compute, plant.step
     applied2 = applied5 = 0.0
     report_every = max(1, cycles // 20)
     started = time.perf_counter()
@@ -81,9 +82,9 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     try:
         for k in range(cycles):
             t = k * dt
-            th2, th5 = plant.encoder_angles()
-            out = step.compute(t, th2, th5)
-            plant.step(applied2, applied5)          # last cycle's torque acts now: one period of delay
+            th2, th5 = encoder()
+            out = compute(t, th2, th5)
+            advance(applied2, applied5)             # last cycle's torque acts now: one period of delay
             applied2, applied5 = out.tau2, out.tau5
             c_t[k], c_th2[k], c_th5[k], c_w2[k], c_w5[k] = t, th2, th5, state.w2, state.w5
             c_r2[k], c_r5[k], c_x[k], c_y[k], c_xr[k], c_yr[k] = ref.th2, ref.th5, step.x, step.y, ref.x, ref.y

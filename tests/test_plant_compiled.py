@@ -77,6 +77,23 @@ def test_plant_is_compiled_by_default_when_numba_is_installed():
     assert plant.compiled
 
 
+def test_a_compiled_plant_that_fails_to_load_falls_back_to_pure_python_with_a_warning(monkeypatch):
+    import fivebar_rt.sim
+    from fivebar_rt.sim import plant as plant_module
+
+    monkeypatch.delattr(fivebar_rt.sim, "compiled")
+    monkeypatch.setitem(sys.modules, "fivebar_rt.sim.compiled", None)   # its import now fails
+    plant_module.compiled_available.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="compiled plant unavailable"):
+            plant = Plant(ROBOT, PlantConfig(), 0.001, 3.82, 131072, math.radians(100), math.radians(80))
+        assert not plant.compiled
+        plant.step(0.1, -0.1)
+        assert plant.w2 > 0.0
+    finally:
+        plant_module.compiled_available.cache_clear()
+
+
 def test_simulation_runs_the_same_with_either_plant():
     from fivebar_rt.config import CONFIG_DIR
     from fivebar_rt.control.build import load_controllers

@@ -11,8 +11,10 @@ apply an RPDO at the next SYNC).
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -77,17 +79,27 @@ def rk4(g, k, assembly, f: Forces, q2, q5, v2, v5, time, t2, t5, h, substeps):
     return q2, q5, v2, v5, time
 
 
+@functools.cache
 def compiled_available() -> bool:
-    """Whether numba is installed (the `fast` extra): Plant then integrates in compiled code."""
-    return importlib.util.find_spec("numba") is not None
+    """Whether the compiled integrator loads: numba installed (the `fast` extra) and able to compile
+    or load its cache. If numba is there but fails (no writable cache directory, say), say so once
+    and use the pure-Python plant."""
+    if importlib.util.find_spec("numba") is None:
+        return False
+    try:
+        from . import compiled  # noqa: F401
+    except Exception as exc:   # numba raises a variety (RuntimeError, its own errors, OSError)
+        warnings.warn(f"compiled plant unavailable, integrating in pure Python: {exc}", RuntimeWarning, 2)
+        return False
+    return True
 
 
 class Plant:
     """True state of the linkage; `step(T2, T5)` advances one control period.
 
     `compiled`: integrate with the numba-compiled `rk4` (same source, same
-    floats to ≤ 1e-12); None = whenever numba is installed. numba is imported
-    here, on the first compiled plant, never by `import fivebar_rt`.
+    floats to ≤ 1e-12); None = whenever `compiled_available()`. numba is
+    imported here, on the first compiled plant, never by `import fivebar_rt`.
     """
 
     def __init__(self, nominal: FiveBar, config: PlantConfig, dt: float, torque_limit_nm: float,

@@ -21,7 +21,8 @@ class Inertia(NamedTuple):
 
     Link 3 and the payload move with joint A, link 4 with joint B, so each
     enters through its inertia about that joint and its coupling to the
-    motor link: six numbers (four more for gravity), and M and h take a few dozen operations.
+    motor link: six numbers (four more for gravity), with which M and h take
+    a few dozen float operations.
     """
     jm2: float   # jo2 + (m3 + mp)·l2²: motor 2's axis carrying link 3 and the payload at A
     jm5: float   # jo5 + m4·l5²

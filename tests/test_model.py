@@ -253,6 +253,13 @@ def test_bad_robot_config_names_file_and_key(tmp_path, key, value, message):
     assert str(err.value).startswith(f"{path}: {message}")
 
 
+def test_link_state_is_a_link_state_named_tuple():
+    from fivebar_rt.model.kinematics import LinkState
+    ls = ROBOT.link_state(*REF)          # built with tuple.__new__, not the NamedTuple constructor
+    assert type(ls) is LinkState and ls == LinkState(*ls) and ls._asdict()["px"] == ls.px == ls[8]
+    assert repr(ls).startswith("LinkState(c2=")
+
+
 def test_assembly_tracker_keeps_the_mode_it_is_in():
     """The tracker starts in the configured mode and then follows whichever
     solution is nearer the previous point: seeded near the mirror solution it

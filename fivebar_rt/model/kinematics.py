@@ -129,6 +129,11 @@ def inverse_state(g: Geometry, x, y, side_a, side_b):
     return math.atan2(ay, ax), math.atan2(by, bx - l1), _from_points(g, c2, s2, c5, s5, ax, ay, bx, by, x, y)
 
 
+# LinkState(...) runs the NamedTuple's Python-level __new__: a fifth of link_state's time on the
+# control step. tuple.__new__ builds the same object directly (sim.compiled teaches numba this call).
+_new_tuple = tuple.__new__
+
+
 def _from_points(g: Geometry, c2, s2, c5, s5, ax, ay, bx, by, px, py) -> LinkState:
     _, l2, l3, l4, l5 = g
     c3, s3 = (px - ax) / l3, (py - ay) / l3
@@ -142,7 +147,7 @@ def _from_points(g: Geometry, c2, s2, c5, s5, ax, ay, bx, by, px, py) -> LinkSta
     d35 = l5 * (c5 * s4 - s5 * c4) * r3
     d42 = -l2 * (c2 * s3 - s2 * c3) * r4
     d45 = l5 * (c5 * s3 - s5 * c3) * r4
-    return LinkState(c2, s2, c3, s3, c4, s4, c5, s5, px, py, det, d32, d35, d42, d45)
+    return _new_tuple(LinkState, (c2, s2, c3, s3, c4, s4, c5, s5, px, py, det, d32, d35, d42, d45))
 
 
 def jacobian(g: Geometry, ls: LinkState):

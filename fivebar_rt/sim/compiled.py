@@ -23,10 +23,23 @@ from pathlib import Path
 
 import numba
 import numpy as np
-from numba.extending import register_jitable
+from numba import types
+from numba.extending import overload, register_jitable
 
 from ..model import FiveBar, dynamics, kinematics
 from . import plant
+
+@overload(tuple.__new__)
+def _tuple_new(cls, values):
+    """`tuple.__new__(SomeNamedTuple, values)`, as `model.kinematics` builds a LinkState."""
+    if isinstance(cls, types.NamedTupleClass) and isinstance(values, types.BaseTuple):
+        named = cls.instance_class
+
+        def build(cls, values):
+            return named(*values)
+        return build
+    return None
+
 
 for _fn in (kinematics.passive_joint, kinematics.link_state, kinematics._from_points, kinematics.convective,
             dynamics.mass_and_bias, dynamics.accelerations, plant.motor_accelerations, plant.rk4):

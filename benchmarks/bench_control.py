@@ -104,7 +104,7 @@ def main(argv=None):
             "# Performance of the control path",
             "",
             f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, "
-            f"Python {platform.python_version()}, other work running) with",
+            f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} from other work) with",
             "",
             "    .venv/bin/python benchmarks/bench_control.py",
             "",

@@ -3,11 +3,11 @@ and what the compiled plant costs to start.
 
     .venv/bin/python benchmarks/bench_sim.py [--scenario fig4-circle-mismatch] [--repeats 5] [--no-write]
 
-Per controller and plant: `repeats` runs of one scenario, interleaved (compiled, pure, compiled, ...),
-each after a bare-Python baseline (the same 60 multiply-adds as bench_control.py), so a busy machine
-shows as a slower baseline in the same run. The real-time factor is simulated time over the wall time
-of the loop (control step + plant + recording); one more run per controller times every cycle for the
-median and p99. Start-up is measured in fresh processes: `import fivebar_rt`, numba's first compile
+`repeats` rounds; each round runs every controller with the compiled and then the pure plant, each run
+after a bare-Python baseline (the same 60 multiply-adds as bench_control.py), so a busy machine shows
+as a slower baseline in the same run and a change of load hits every row alike. The real-time factor is
+simulated time over the wall time of the loop (control step + plant + recording); one more run per
+controller and round times every cycle for the median and p99. Start-up is measured in fresh processes: `import fivebar_rt`, numba's first compile
 (an empty cache directory), a load from the cache, and the whole `fivebar-rt simulate` command.
 Replaces the "Offline simulation speed" section of docs/performance.md unless --no-write.
 """
@@ -126,24 +126,32 @@ def main(argv=None):
     scenario = named_scenario(args.scenario)
     cycles = int(round(scenario.duration_s / scenario.dt_s)) + 1
     simulate(robot, controllers, scenario, "ctc")          # the compiled plant loaded, caches warm
+    load = os.getloadavg()[0]
 
-    rows, baselines = [], []
-    for name in CONTROLLERS:
-        factors = {True: [], False: []}
-        for _ in range(args.repeats):
+    # Round-robin over controllers and plants, so a change in the machine's load hits every row alike.
+    factors = {(name, compiled): [] for name in CONTROLLERS for compiled in (True, False)}
+    timings = {name: [] for name in CONTROLLERS}
+    baselines = []
+    for _ in range(args.repeats):
+        for name in CONTROLLERS:
             for compiled in (True, False):
                 baselines.append(bare_python_us())
-                factors[compiled].append(simulate(robot, controllers, scenario, name, compiled=compiled).realtime_factor)
-        timed = "%.1f / %.1f" % cycle_times(robot, controllers, scenario, name)   # compiled plant
+                factors[name, compiled].append(
+                    simulate(robot, controllers, scenario, name, compiled=compiled).realtime_factor)
+            timings[name].append(cycle_times(robot, controllers, scenario, name))   # compiled plant
+    rows = []
+    for name in CONTROLLERS:
+        med, p99 = min(timings[name])          # the least disturbed of the timed runs
+        timed = f"{med:.1f} / {p99:.1f} ({scenario.dt_s * 1e6 / med:.0f}×)"
         for compiled in (True, False):
-            f = np.asarray(factors[compiled])
+            f = np.asarray(factors[name, compiled])
             rows.append((name, "compiled (numba)" if compiled else "pure Python", float(np.median(f)), f.min(), f.max(),
                          scenario.duration_s / float(np.median(f)) / cycles * 1e6, timed if compiled else "—"))
     base = float(np.median(baselines))
     s = startup(args.scenario)
 
     table = ["| controller | plant | real-time factor, median (min–max) | µs per cycle (mean) | "
-             "per cycle / baseline | one cycle timed: median / p99 (µs) |", "|---|---|---|---|---|---|"]
+             "per cycle / baseline | one cycle timed: median / p99 µs (dt / median) |", "|---|---|---|---|---|---|"]
     for name, plant, med_f, lo, hi, per_cycle, timed in rows:
         table.append(f"| {name} | {plant} | {med_f:.0f}× ({lo:.0f}–{hi:.0f}) | {per_cycle:.1f} | "
                      f"{per_cycle / base:.1f}× | {timed} |")
@@ -152,7 +160,8 @@ def main(argv=None):
         SECTION,
         "",
         f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, Python "
-        f"{platform.python_version()}, numba {__import__('numba').__version__}, other work running) with",
+        f"{platform.python_version()}, numba {__import__('numba').__version__}, load average {load:.1f} "
+        "from other work) with",
         "",
         f"    .venv/bin/python benchmarks/bench_sim.py --scenario {args.scenario} --repeats {args.repeats}",
         "",
@@ -160,7 +169,10 @@ def main(argv=None):
         f"one process, one core. {args.repeats} runs per row, compiled and pure interleaved; bare-Python "
         f"baseline (bench_control.py's 60 multiply-adds) median {base:.2f} µs over the runs "
         f"({min(baselines):.2f}–{max(baselines):.2f}). The real-time factor times the loop only (set-up is "
-        "below); the last column is one more run with every cycle timed (the stamp adds ≈ 0.2 µs).",
+        "below); the last column comes from one more run per repeat with every cycle timed (the stamp adds "
+        "≈ 0.2 µs), the one with the lowest median: the median leaves out the cycles in which another "
+        "process had our core (they make the p99), so dt / median is the factor on an unshared core, and "
+        "the gap to the loop's mean is the time other work took.",
         "",
         *table,
         "",

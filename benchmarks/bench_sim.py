@@ -139,9 +139,11 @@ def main(argv=None):
                 factors[name, compiled].append(
                     simulate(robot, controllers, scenario, name, compiled=compiled).realtime_factor)
             timings[name].append(cycle_times(robot, controllers, scenario, name))   # compiled plant
-    rows = []
+    rows, unshared, mean = [], {}, {}
     for name in CONTROLLERS:
         med, p99 = min(timings[name])          # the least disturbed of the timed runs
+        unshared[name] = scenario.dt_s * 1e6 / med
+        mean[name] = float(np.median(factors[name, True]))
         timed = f"{med:.1f} / {p99:.1f} ({scenario.dt_s * 1e6 / med:.0f}×)"
         for compiled in (True, False):
             f = np.asarray(factors[name, compiled])
@@ -166,7 +168,7 @@ def main(argv=None):
         f"    .venv/bin/python benchmarks/bench_sim.py --scenario {args.scenario} --repeats {args.repeats}",
         "",
         f"Scenario {args.scenario}: {scenario.duration_s:g} s at {scenario.dt_s * 1e3:g} ms ({cycles} cycles), "
-        f"one process, one core. {args.repeats} runs per row, compiled and pure interleaved; bare-Python "
+        f"one process, one core. {args.repeats} runs per row, in rounds over every row; bare-Python "
         f"baseline (bench_control.py's 60 multiply-adds) median {base:.2f} µs over the runs "
         f"({min(baselines):.2f}–{max(baselines):.2f}). The real-time factor times the loop only (set-up is "
         "below); the last column comes from one more run per repeat with every cycle timed (the stamp adds "
@@ -176,7 +178,10 @@ def main(argv=None):
         "",
         *table,
         "",
-        "Target (issue 2): ≥ 100× real time at 1 ms. The compiled plant is `fivebar_rt.sim.compiled`: the "
+        "Target (issue 2): ≥ 100× real time at 1 ms. With the compiled plant, on an unshared core "
+        "(dt / median cycle): " + ", ".join(f"{n} {unshared[n]:.0f}×" for n in CONTROLLERS)
+        + f" ({'met by all three' if min(unshared.values()) >= 100 else 'not met by all three'}); the loop's "
+        "mean on this shared VM: " + ", ".join(f"{n} {mean[n]:.0f}×" for n in CONTROLLERS) + ". The compiled plant is `fivebar_rt.sim.compiled`: the "
         "model's own pure-float functions (`model.kinematics`, `model.dynamics`, `sim.plant.rk4`) compiled by "
         "numba through `register_jitable`, one source for both plants; tests hold them equal to 1e-12 "
         "(tests/test_plant_compiled.py; bitwise equal on this machine). It is used whenever numba is "

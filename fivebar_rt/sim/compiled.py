@@ -12,9 +12,9 @@ numba's dispatcher types floats and arrays in C but NamedTuples in Python,
 which would cost more than the whole step.
 
 `cache=True` keeps the machine code between runs, but numba checks only the
-timestamp of the file holding the entry point, not of the functions it calls;
-so the entry point's name carries a digest of the model sources, and an edit
-there compiles afresh instead of loading stale physics.
+file holding the entry point (a hash of its content), not the files of the
+functions it calls; so the entry point's name carries a digest of the model
+sources, and an edit there compiles afresh instead of loading stale physics.
 """
 from __future__ import annotations
 
@@ -29,9 +29,11 @@ from numba.extending import overload, register_jitable
 from ..model import FiveBar, dynamics, kinematics
 from . import plant
 
+
 @overload(tuple.__new__)
 def _tuple_new(cls, values):
-    """`tuple.__new__(SomeNamedTuple, values)`, as `model.kinematics` builds a LinkState."""
+    """`tuple.__new__(SomeNamedTuple, values)`, which numba lacks: `model.kinematics` builds its
+    LinkState that way (cheaper in CPython than the NamedTuple's constructor)."""
     if isinstance(cls, types.NamedTupleClass) and isinstance(values, types.BaseTuple):
         named = cls.instance_class
 

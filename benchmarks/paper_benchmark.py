@@ -196,16 +196,33 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs):
         *[f"- {name}: " + ", ".join(f"{k} = {v:g}" for k, v in dataclasses.asdict(getattr(gains, name)).items())
           for name in controllers],
         "",
-        "- A 5 ms period with the one-period transport delay bounds the loop gain: the boundary-layer "
-        "slope k/Φ (SMC) or k_f/S (FSMC) above ≈ 1.6–2 N·m per rad/s limit-cycles at 15–25 Hz "
-        "(SMC with Φ = 0.5 did, at 0.85 mm). The same bound holds the error an unknown payload leaves.",
-        "- The fuzzy system's ṡ input, normalised with Ṡ ≤ 100 rad/s², destabilises the loop at 5 ms "
-        "(the low-passed difference of s lags by about a period there), so Ṡ is large and the fuzzy term "
-        "acts mostly through s.",
-        "- The unmodelled 0.5 kg payload at 2× speed is ≈ 0.85 N·m of torque the model does not know "
-        "(half of what the lemniscate needs). No fixed boundary-layer gain that is stable at 5 ms "
-        "holds it under 1 mm; the disturbance observer (beyond the paper, `disturbance_observer_hz`, "
-        "docs/model.md) brings most of those cases under 1 mm, not all of them.",
+        "Why the earlier gain set (λ = 40, disturbance observer at 4 Hz, no estimates) missed, from the "
+        "error and torque traces of the worst cases:",
+        "",
+        "- Payload at 2× speed (lemniscate peaks of 2.3 mm, 3.6–3.9 s to stay within 1 mm): the 0.5 kg payload "
+        "is ≈ 0.85 N·m the model does not know, varying with the path at 0.7–1.3 Hz; a 4 Hz low-pass of the "
+        "residual lags it, and a boundary-layer gain that is stable at 5 ms cannot hold it under 1 mm. Fix: an "
+        "adaptive payload mass (Slotine–Li, `payload_adaptation`): the payload torque is m·Jᵀ(J·q̈_d + J̇·q̇_d), "
+        "linear in m, so once m is learned it is fed forward with no lag. Worst payload RMS 1.15 → 0.27 mm.",
+        "- 13 cm off, the line (0.60 s): the disturbance observer slowed the approach (0.555 s without it), and "
+        "with s = ė + λe the −Mλė term of T̂ brakes the robot to k/(Mλ) rad/s far from the path. Fix: the "
+        "approach surface s = ė + v·tanh(λe/v) (`approach_speed_radps`; the paper's surface near the path), and "
+        "the estimates freeze outside the boundary layer and while a clipped torque acts (the torque limit, not "
+        "the model, then explains s: without the freeze the payload estimate overshot to 1.8 kg after an approach).",
+        "- The 5 ms nominal cases limit-cycled (torque TV ≈ 88 N·m/s, 0.3 mm): the fuzzy surface's slope at s = 0 is "
+        "1.44, so k_f/S = 1.52 was 2.2 N·m per rad/s there, with the observer's lagging difference of speeds in "
+        "the loop. Without the observer and with λ = 30 they are gone (TV 4–6 N·m/s).",
+        "- Without the observer the Coulomb friction of the mismatched plant (0.05 N·m) left 0.28 mm at base speed; "
+        "an adaptive Coulomb term per motor (`friction_adaptation`, on the estimated speed, learning only on the "
+        "path) brings it to 0.04 mm.",
+        "- Chattering: FSMC and SMC share T̂ and the estimates; with SMC tuned for its own best on the same targets "
+        "(λ = 30, k = 3.8, Φ = 1.9: all 216 pass) its torque TV is lower than FSMC's. At equal accuracy the fuzzy "
+        "term is the noisier one: its small-signal slope is 1.44·k_f/S = 2.2 N·m per rad/s (SMC: k/Φ = 2.0), and "
+        "its ṡ input adds the noise of a differenced s (a 10 Hz filter instead of 25 Hz took FSMC's median TV from "
+        "8.4 to 7.9 N·m/s). Larger S lowers it (S = 3.5: 6.7 N·m/s, below SMC) but then 9 cases (lemniscate at 2× with "
+        "payload, 13 cm off) take 0.6–0.78 s to come within 1 mm: with the paper's rule table no single S meets both.",
+        "- Ṡ ≤ 200 rad/s² amplifies the noise of ṡ into torque (median TV ×1.8, and limit cycles at 5 ms), so Ṡ "
+        "stays large and the fuzzy term acts mostly through s.",
         "",
     ]
     for c in controllers:

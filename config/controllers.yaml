@@ -10,15 +10,25 @@ ctc:                     # computed torque, eq. 3–4
 
 smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   lambda_per_s: 30.0     # sliding-surface slope s = ė + λe
-  k_nm: 2.0              # switching gain
-  phi_radps: 1.0         # boundary layer (0.5 limit-cycles at 5 ms)
+  k_nm: 3.8              # switching gain (the torque limit: fastest reaching)
+  phi_radps: 1.9         # boundary layer: k/Φ = 2 N·m per rad/s (0.5 limit-cycled at 5 ms with k = 2)
   sdot_filter_hz: 50.0   # only reported for SMC
-  disturbance_observer_hz: 4.0   # beyond the paper; 0 = eq. 5–6 exactly
+  # Beyond the paper (docs/model.md); each 0 gives eq. 5–6 exactly.
+  disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
+  payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
+  payload_max_kg: 2.0
+  friction_adaptation: 10.0      # adaptive Coulomb friction per motor
+  approach_speed_radps: 2.0      # far from the path, approach at this joint speed
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
-  lambda_per_s: 40.0
+  lambda_per_s: 30.0
   kf_nm: 3.8             # full-scale fuzzy output (the torque limit: fastest reaching)
-  s_range_radps: 2.5     # S: |s| at which the fuzzy input saturates (k_f/S > 1.6 limit-cycles at 5 ms)
-  sdot_range_radps2: 1000.0  # Ṡ: smaller values limit-cycle at 5 ms (docs/paper-benchmark.md)
-  sdot_filter_hz: 25.0   # low-pass on the difference of s
-  disturbance_observer_hz: 4.0   # beyond the paper; 0 = the fuzzy SMC of DESIGN §3 exactly
+  s_range_radps: 2.5     # S: larger is smoother but approaches slower (docs/paper-benchmark.md)
+  sdot_range_radps2: 1000.0  # Ṡ: smaller values amplify the noise of ṡ into torque
+  sdot_filter_hz: 10.0   # low-pass on the difference of s
+  # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of DESIGN §3 exactly.
+  disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
+  payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
+  payload_max_kg: 2.0
+  friction_adaptation: 10.0      # adaptive Coulomb friction per motor
+  approach_speed_radps: 2.0      # far from the path, approach at this joint speed

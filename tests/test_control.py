@@ -57,11 +57,19 @@ def test_ctc_makes_the_model_follow_the_prescribed_error_dynamics():
         assert a - ar == pytest.approx(-2 * lam * ed - lam * lam * e, rel=1e-9)
 
 
+PAPER_LAW = {"disturbance_observer_hz": "0", "payload_adaptation": "0", "friction_adaptation": "0",
+             "approach_speed_radps": "0"}   # the options beyond the paper, all off
+
+
+def _paper(controller):
+    return with_overrides(CONTROLLERS, controller, PAPER_LAW)
+
+
 @pytest.mark.parametrize("controller", ["smc", "fsmc"])
 def test_sliding_laws_equivalent_part_holds_s_constant(controller):
     """T̂ alone gives ṡ = ë + λė = 0 on the model; the switching term is reported separately."""
     state, ref = _state_and_ref()
-    law = build_controller(controller, ROBOT, CONTROLLERS, 0.001)
+    law = build_controller(controller, ROBOT, _paper(controller), 0.001)
     out = law.update(state, ref, ControlOutput())
     lam = getattr(CONTROLLERS, controller).lambda_per_s
     assert out.s2 == pytest.approx((state.w2 - ref.w2) + lam * (state.th2 - ref.th2))
@@ -77,6 +85,72 @@ def test_smc_switching_term_is_minus_k_tanh():
     out = build_controller("smc", ROBOT, CONTROLLERS, 0.001).update(state, ref, ControlOutput())
     g = CONTROLLERS.smc
     assert out.switch5 == pytest.approx(-g.k_nm * math.tanh(out.s5 / g.phi_radps))
+
+
+@pytest.mark.parametrize("controller", ["smc", "fsmc"])
+def test_approach_surface_is_the_papers_near_the_path_and_bounds_the_speed_far_off(controller):
+    config = with_overrides(_paper(controller), controller, {"approach_speed_radps": "2"})
+    lam, v = getattr(config, controller).lambda_per_s, 2.0
+    state, ref = _state_and_ref()
+    th5 = state.th5
+    for offset, paper_like in ((1e-4, True), (0.2, False)):
+        state.th2, state.th5 = ref.th2 + offset, th5
+        state.links = ROBOT.link_state(state.th2, state.th5)
+        out = build_controller(controller, ROBOT, config, 0.001).update(state, ref, ControlOutput())
+        e2, ed2 = state.th2 - ref.th2, state.w2 - ref.w2
+        assert out.s2 == pytest.approx(ed2 + v * math.tanh(lam * e2 / v))
+        if paper_like:
+            assert out.s2 == pytest.approx(ed2 + lam * e2, rel=1e-5)
+        else:
+            assert abs(out.s2 - ed2) <= v          # on s = 0 the error closes at speed ≤ v
+        # T̂ still holds s constant on the model: ë + λ·(1 − tanh²)·ė = 0.
+        a2, _ = ROBOT.forward_dynamics(state.th2, state.th5, state.w2, state.w5, out.tau_hat2, out.tau_hat5)
+        slope = lam * (1 - math.tanh(lam * e2 / v) ** 2)
+        assert (a2 - ref.a2) + slope * ed2 == pytest.approx(0, abs=1e-9)
+
+
+def _payload_estimates(scenario, controller="fsmc", config=CONTROLLERS):
+    estimates = []
+    run = simulate(ROBOT_CONFIG, config, named_scenario(scenario), controller,
+                   on_cycle=lambda k, step: estimates.append(step.controller.payload))
+    return tracking_metrics(run.data), np.array(estimates)
+
+
+@pytest.mark.parametrize("controller", ["smc", "fsmc"])
+def test_payload_estimate_converges_to_the_unmodelled_payload(controller):
+    """On the nominal plant with the 0.5 kg tool payload the model does not know."""
+    assert getattr(CONTROLLERS, controller).payload_adaptation > 0
+    m, estimates = _payload_estimates("fig4-lemniscate-2x-payload", controller)
+    assert np.mean(estimates[-1000:]) == pytest.approx(0.5, rel=0.1)
+    assert m.converged_rms_mm < 0.1
+    paper, _ = _payload_estimates("fig4-lemniscate-2x-payload", controller, _paper(controller))
+    assert paper.converged_rms_mm > 5 * m.converged_rms_mm
+
+
+def test_payload_cases_within_1mm_and_the_approach_within_0_6s():
+    m, _ = _payload_estimates("fig6-lemniscate-2x-dt5-mismatch-payload")
+    assert m.converged_rms_mm < 0.5 and m.time_to_1mm_s <= 0.6
+    m, _ = _payload_estimates("fig6-line-payload")
+    assert m.time_to_1mm_s <= 0.6
+
+
+def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped():
+    state, ref = _state_and_ref()
+    law = build_controller("fsmc", ROBOT, CONTROLLERS, 0.001)
+    ref.a2 = -50.0                      # a large regressor, of the sign that raises the estimate
+    w2, state.w2 = state.w2, ref.w2 + 5.0   # s far outside the boundary layer (S = 2.5 rad/s)
+    law.update(state, ref, ControlOutput())
+    assert law.payload == 0.0 and law.coulomb2 == 0.0
+    state.w2 = w2                           # inside it: the estimate moves
+    out = law.update(state, ref, ControlOutput())
+    law.torque_applied(out.tau2, out.tau5)
+    moved = law.payload
+    assert moved > 0.0
+    out = law.update(state, ref, ControlOutput())
+    law.torque_applied(3.8 if out.tau2 > 0 else -3.8, out.tau5)   # clipped by the limit
+    before = law.payload
+    law.update(state, ref, ControlOutput())
+    assert law.payload == before
 
 
 def test_observer_tracks_a_ramp_without_lag_and_smooths_quantisation():
@@ -225,7 +299,7 @@ def test_cli_user_errors_are_one_line_without_traceback(args, expected):
 
 def test_check_config_reports_a_bad_key(tmp_path):
     bad = tmp_path / "controllers.yaml"
-    bad.write_text((CONFIG_DIR / "controllers.yaml").read_text().replace("k_nm: 2.0", "k_nm: fast"))
+    bad.write_text((CONFIG_DIR / "controllers.yaml").read_text().replace("k_nm: 3.8", "k_nm: fast"))
     result = _cli("check-config", str(CONFIG_DIR / "robot.yaml"), str(bad))
     assert result.returncode == 2
     assert result.stdout.startswith(f"{CONFIG_DIR / 'robot.yaml'}: ok")
@@ -234,10 +308,9 @@ def test_check_config_reports_a_bad_key(tmp_path):
 
 def test_disturbance_observer_removes_most_of_the_unmodelled_payload_error():
     scenario = named_scenario("fig4-circle-2x-payload")
-    with_dob = tracking_metrics(simulate(ROBOT_CONFIG, CONTROLLERS, scenario, "fsmc").data)
-    without = with_overrides(CONTROLLERS, "fsmc", {"disturbance_observer_hz": "0"})
-    paper_law = tracking_metrics(simulate(ROBOT_CONFIG, without, scenario, "fsmc").data)
-    assert CONTROLLERS.fsmc.disturbance_observer_hz > 0
+    observer = with_overrides(_paper("fsmc"), "fsmc", {"disturbance_observer_hz": "4"})
+    with_dob = tracking_metrics(simulate(ROBOT_CONFIG, observer, scenario, "fsmc").data)
+    paper_law = tracking_metrics(simulate(ROBOT_CONFIG, _paper("fsmc"), scenario, "fsmc").data)
     assert with_dob.converged_rms_mm < 0.5 * paper_law.converged_rms_mm
     assert with_dob.converged_rms_mm < 1.0
 

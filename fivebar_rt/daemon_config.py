@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .config import ConfigError, checked, from_mapping, load_yaml, positive
+from .config import ConfigError, checked, from_mapping, load_yaml, positive, required
 from .control.build import ControllerName, ControllersConfig, load_controllers
 from .fieldbus import AxisConfig, DriveProfile, check_bus_config, load_profile
 from .log import LogSettings
@@ -68,13 +68,20 @@ class OperatorConfig:
     reference_posture_deg: tuple[float, float] = (100.0, 80.0)   # th2, th5 held during `calibrate`
 
 
+def _file_name(value: str) -> bool:
+    return bool(value.strip())
+
+
+_FILE = "a file name (relative to this config, or absolute)"
+
+
 @dataclass(frozen=True, kw_only=True)
 class _DaemonFile:
-    robot: str
-    controllers: str
-    fuzzy: str = "fuzzy.yaml"          # the FSMC's sets and rules
+    robot: str = required(_file_name, _FILE)
+    controllers: str = required(_file_name, _FILE)
+    fuzzy: str = checked("fuzzy.yaml", _file_name, _FILE)          # the FSMC's sets and rules
     controller: ControllerName = "fsmc"
-    drive_profile: str
+    drive_profile: str = required(_file_name, _FILE)
     bus: dict[str, Any]
     axes: Axes
     loop: LoopConfig = LoopConfig()

@@ -98,3 +98,16 @@ def test_garbage_bytes_are_a_config_error(tmp_path):
         with pytest.raises(ConfigError) as err:
             load_yaml(f)
         assert str(err.value).startswith(f"{f}: {expected}")
+
+
+def test_an_empty_file_reference_names_the_key_not_the_directory(tmp_path):
+    """What Hypothesis found: `robot: ''` used to fail on reading the config's directory."""
+    import pytest
+    for key in ("robot", "controllers", "fuzzy", "drive_profile"):
+        data = yaml.safe_load((CONFIG_DIR / "fivebar.yaml").read_text())
+        data[key] = "  "
+        target = tmp_path / f"{key}.yaml"
+        target.write_text(yaml.safe_dump(data))
+        with pytest.raises(ConfigError) as err:
+            load_daemon_config(target)
+        assert str(err.value) == f"{target}: {key}: expected a file name (relative to this config, or absolute), got '  '"

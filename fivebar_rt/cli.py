@@ -228,14 +228,14 @@ def cmd_run(args) -> int:
 
     from .control.build import CONTROLLER_NAMES
     from .daemon_config import load_daemon_config
-    from .fieldbus import parse_bus_override
+    from .fieldbus import override_bus
     from .loop import CONFIGURED, run
     from .scenario import load_scenario
 
     config = load_daemon_config(args.config)
     plant = None
     if args.bus:
-        config = config.replace(bus=parse_bus_override(args.bus))
+        config = config.replace(bus=override_bus(config.bus, args.bus))
     if args.rate:
         config = config.replace(loop=dataclasses.replace(config.loop, rate_hz=args.rate))
     if args.controller:
@@ -256,7 +256,7 @@ def add_run(sub) -> None:
     p = sub.add_parser("run", help="the real-time daemon: drives over CANopen, one control cycle per period")
     p.add_argument("--config", default=str(CONFIG_DIR / "fivebar.yaml"), help="daemon YAML (default: %(default)s)")
     p.add_argument("--sim", action="store_true", help="against simulated CiA 402 drives in this process")
-    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="override the config's bus, e.g. socketcan:can0")
+    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="override the config's bus, e.g. socketcan:can0 (its bitrate is kept)")
     p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control rate (default: the config's)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="tracking time, then stop (default: until SIGINT/SIGTERM)")
     p.add_argument("--scenario", metavar="NAME|FILE", help="take the path (and in --sim the plant) from a scenario")
@@ -380,13 +380,13 @@ def cmd_calibrate(args) -> int:
     import math
 
     from .daemon_config import load_daemon_config
-    from .fieldbus import open_bus, parse_bus_override
+    from .fieldbus import open_bus, override_bus
     from .ops.calibration import CalibrationError, calibrate, write_calibration
     from .ops.client import OperatorError, request, socket_candidates
 
     config = load_daemon_config(args.config)
     if args.bus:
-        config = config.replace(bus=parse_bus_override(args.bus))
+        config = config.replace(bus=override_bus(config.bus, args.bus))
     if not args.sim:   # two masters on one bus: never
         for path in socket_candidates(config.operator.socket, None):
             try:
@@ -440,7 +440,7 @@ def add_calibrate(sub) -> None:
                                          "posture (drives booted and configured, never enabled)")
     p.add_argument("--config", default=str(CONFIG_DIR / "fivebar.yaml"), help="daemon YAML (default: %(default)s)")
     p.add_argument("--sim", action="store_true", help="against simulated drives in this process")
-    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="override the config's bus, e.g. socketcan:can0")
+    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="override the config's bus, e.g. socketcan:can0 (its bitrate is kept)")
     p.add_argument("--output", metavar="FILE", help="write here instead of the config's operator.calibration_file")
     p.set_defaults(func=cmd_calibrate)
 

@@ -9,7 +9,7 @@ import yaml
 
 from fivebar_rt.config import ConfigError, REPO_ROOT
 from fivebar_rt.fieldbus import (FieldbusError, PdoLayout, check_bus_config, cycle_budget, frame_bits, load_profile,
-                                 open_bus, parse_bus_override, profile_budget)
+                                 open_bus, override_bus, parse_bus_override, profile_budget)
 
 PROFILE = REPO_ROOT / "drivers/delta_asda/profile.yaml"
 
@@ -103,6 +103,14 @@ def test_profile_object_not_mappable_in_eds(tmp_path):
 
 
 # --- bus config ------------------------------------------------------------------------
+def test_bus_override_keeps_the_bitrate_and_same_interface_settings():
+    config = {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000, "receive_own_messages": False}
+    assert override_bus(config, "socketcan:can1") == {**config, "channel": "can1"}
+    assert override_bus(config, "pcan:PCAN_USBBUS1") == {"interface": "pcan", "channel": "PCAN_USBBUS1",
+                                                         "bitrate": 1_000_000}
+    assert override_bus("not a mapping", "virtual:x") == {"interface": "virtual", "channel": "x"}
+
+
 def test_bus_override_strings():
     assert parse_bus_override("socketcan:can0") == {"interface": "socketcan", "channel": "can0"}
     assert parse_bus_override("remote:ws://127.0.0.1:54701/") == {"interface": "remote",

@@ -10,7 +10,7 @@ Modules, one job each:
     budget.py     bus budget of one cycle (python -m fivebar_rt.fieldbus.budget)
     errors.py     FieldbusError
 """
-from .bus import check_bus_config, open_bus, parse_bus_override
+from .bus import check_bus_config, open_bus, override_bus, parse_bus_override
 from .cia402 import CiA402State, Target, next_controlword, state_from_statusword
 from .codec import OBJECTS, PdoLayout, emcy_text
 from .errors import FieldbusError
@@ -20,7 +20,8 @@ from .profile import AxisConfig, DriveProfile, load_profile
 __all__ = [
     "AxisConfig", "AxisFeedback", "Budget", "CiA402State", "DriveProfile", "EmcyEvent", "Feedback",
     "FieldbusError", "Master", "OBJECTS", "PdoLayout", "Target", "check_bus_config", "cycle_budget", "emcy_text",
-    "frame_bits", "load_profile", "next_controlword", "open_bus", "parse_bus_override", "profile_budget",
+    "frame_bits", "load_profile", "next_controlword", "open_bus", "override_bus", "parse_bus_override",
+    "profile_budget",
     "state_from_statusword",
 ]
 

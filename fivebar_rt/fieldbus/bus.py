@@ -130,3 +130,17 @@ def parse_bus_override(text: str, source: str = "--bus") -> dict[str, Any]:
         raise ConfigError(source, "", f"unknown interface {interface!r} (expected one of: {names})")
     value: str | int = int(channel) if interface in _INT_CHANNELS and channel.isdigit() else channel
     return {"interface": interface, "channel": value}
+
+
+# Settings of the bus itself, not of an interface: they survive `--bus` naming another interface.
+_BUS_WIDE = ("bitrate", "fd", "data_bitrate")
+
+
+def override_bus(bus, text: str, source: str = "--bus") -> dict[str, Any]:
+    """The config's bus mapping with `--bus INTERFACE:CHANNEL` applied: the same interface keeps
+    all its settings, another one keeps only the bus-wide ones (bitrate, fd, data_bitrate)."""
+    override = parse_bus_override(text, source)
+    base = dict(bus) if isinstance(bus, Mapping) else {}
+    if base.get("interface") != override["interface"]:
+        base = {k: v for k, v in base.items() if k in _BUS_WIDE}
+    return base | override

@@ -26,7 +26,7 @@ import threading
 from pathlib import Path
 
 from fivebar_rt.config import ConfigError, from_mapping, load_yaml
-from fivebar_rt.fieldbus import AxisConfig, FieldbusError, load_profile, open_bus, parse_bus_override
+from fivebar_rt.fieldbus import AxisConfig, FieldbusError, load_profile, open_bus, override_bus
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,11 +47,7 @@ def read_drive_side(config_path: str | Path, bus_override: str | None = None):
     for key in ("bus", "drive_profile", "axes"):
         if key not in data:
             raise ConfigError(str(path), key, "missing key")
-    bus = dict(data["bus"]) if isinstance(data["bus"], dict) else data["bus"]
-    if bus_override:
-        if not isinstance(bus, dict):
-            bus = {}
-        bus.update(parse_bus_override(bus_override))
+    bus = override_bus(data["bus"], bus_override) if bus_override else data["bus"]
     bus = check_bus_config(bus, str(path), "bus")
     if not isinstance(data["drive_profile"], str):
         raise ConfigError(str(path), "drive_profile", f"expected a path, got {data['drive_profile']!r}")

@@ -426,6 +426,7 @@ class LogWriter:
         self.start_timeout_s = start_timeout_s
         self.run_id = uuid.uuid4().hex
         self._cap = -1  # write_cycle takes the slow path (LogError) until start()
+        self._r = 0     # the logger's read index as last seen
         self._capacity = self.settings.capacity
         self._w = 0
         self._dropped = 0
@@ -510,7 +511,9 @@ class LogWriter:
         Returns False if the ring was full and the record was dropped (counted).
         `block=True` (offline use only) waits for space instead of dropping."""
         w = self._w
-        if w - self._hdr[_R] >= self._cap:
+        # The logger's read index lives on a cache line the other core writes: read it only when the
+        # last value seen says the ring is full (once per lap), not every cycle.
+        if w - self._r >= self._cap and w - self._read_index() >= self._cap:
             if not block:
                 return self._drop()
             self._wait_for_space(1)
@@ -528,7 +531,7 @@ class LogWriter:
         """Log an event (state change, fault, EMCY, command). Text beyond 192
         UTF-8 bytes is truncated (marked in the file). Same thread as write_cycle."""
         w = self._w
-        if w - self._hdr[_R] >= self._cap:
+        if w - self._r >= self._cap and w - self._read_index() >= self._cap:
             if not block:
                 return self._drop()
             self._wait_for_space(1)
@@ -536,6 +539,10 @@ class LogWriter:
         self._w = w + 1
         self._hdr[_W] = w + 1
         return True
+
+    def _read_index(self) -> int:
+        self._r = self._hdr[_R]
+        return self._r
 
     def _drop(self) -> bool:
         if self._cap < 0:

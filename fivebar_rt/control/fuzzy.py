@@ -257,11 +257,18 @@ class FuzzySurface:
 
     `max_error` is the largest |surface - infer| measured on every cell cut
     into ERROR_CHECK_SUBDIVISIONS steps per side, then on the 3x3 cells around
-    the worst point cut into ERROR_REFINE_SUBDIVISIONS.
+    the worst point cut into ERROR_REFINE_SUBDIVISIONS. It is measured when
+    first read (≈ 1 s, 600k calls), not when the surface is built: every FSMC
+    run, daemon start and benchmark worker builds one, and tests hold the bound.
+
+    The cell holding an input is found without a search: a lookup table on a
+    uniform grid at most half a cell wide gives the cell at or just below it,
+    and one comparison with that cell's upper node settles it (the same cell
+    as bisecting the nodes, for any peaks).
     """
 
-    __slots__ = ("system", "steps_between_peaks", "max_error", "_nodes", "_inv_steps", "_last_cell",
-                 "_stride", "_crease_parity", "_moment", "_area")
+    __slots__ = ("system", "steps_between_peaks", "_max_error", "_nodes", "_inv_steps", "_bins_per_unit",
+                 "_cell_below", "_upper", "_stride", "_crease_parity", "_moment", "_area")
 
     def __init__(self, system: FuzzySystem, steps_between_peaks: int = DEFAULT_STEPS_BETWEEN_PEAKS):
         if not isinstance(steps_between_peaks, int) or steps_between_peaks < 2 or steps_between_peaks % 2:
@@ -275,7 +282,13 @@ class FuzzySurface:
         moment, area = system.moment_and_area_array(s_grid, sdot_grid)
         self._nodes = nodes.tolist()
         self._inv_steps = (1.0 / np.diff(nodes)).tolist()
-        self._last_cell = len(nodes) - 2
+        # Bins of half the narrowest cell, each mapped to the cell holding its left edge less a quarter
+        # bin: an input then lies in that cell or the next (rounding of the bin index stays within the
+        # quarter bin). Upper nodes, the last raised past 1 so the last cell takes s = 1.
+        self._bins_per_unit = bins = math.ceil(2.0 / float(np.diff(nodes).min()))
+        edges = -1.0 + (np.arange(2 * bins + 1) - 0.25) / bins
+        self._cell_below = np.clip(np.searchsorted(nodes, edges, side="right") - 1, 0, len(nodes) - 2).tolist()
+        self._upper = self._nodes[1:-1] + [math.inf]
         self._stride = len(nodes)
         # Half-intervals between peaks alternate the crease direction: cells whose s and ṡ
         # half-interval indices have equal parity hold a crease parallel to s = ṡ, the others
@@ -284,19 +297,28 @@ class FuzzySurface:
         self._crease_parity = [(cell // half) & 1 for cell in range(len(nodes) - 1)]
         self._moment = moment.ravel().tolist()
         self._area = area.ravel().tolist()
-        self.max_error = self._measure_error()
+        self._max_error = None
+
+    @property
+    def max_error(self) -> float:
+        """Largest |surface - infer| (measured on first read, then kept)."""
+        if self._max_error is None:
+            self._max_error = self._measure_error()
+        return self._max_error
 
     def __call__(self, s: float, sdot: float) -> float:
         """T_f(s, ṡ), inputs clipped to [-1, 1]."""
-        nodes, last = self._nodes, self._last_cell
+        nodes, below, upper, bins = self._nodes, self._cell_below, self._upper, self._bins_per_unit
         s = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
         sdot = -1.0 if sdot < -1.0 else 1.0 if sdot > 1.0 else sdot
-        col = bisect_right(nodes, s) - 1
-        if col > last:
-            col = last
-        row = bisect_right(nodes, sdot) - 1
-        if row > last:
-            row = last
+        try:
+            col, row = below[int((s + 1.0) * bins)], below[int((sdot + 1.0) * bins)]
+        except ValueError:  # int(NaN): NaN passes the clipping, and gives NaN as every engine does
+            return math.nan
+        if s >= upper[col]:
+            col += 1
+        if sdot >= upper[row]:
+            row += 1
         u = (s - nodes[col]) * self._inv_steps[col]
         v = (sdot - nodes[row]) * self._inv_steps[row]
         stride = self._stride

@@ -141,6 +141,8 @@ class JointTrajectory:
         rx, ry = ax - cx, ay - cy
         out.th2, out.th5, out.w2, out.w5, out.x, out.y = th2, th5, w2, w5, x, y
         out.a2, out.a5 = (j22 * rx - j12 * ry) / det, (j11 * ry - j21 * rx) / det
+        # A point mass at P needs the force m·p̈_d, which takes the motor torques m·Jᵀp̈_d.
+        out.payload2, out.payload5 = j11 * ax + j21 * ay, j12 * ax + j22 * ay
         return out
 
 
@@ -200,7 +202,7 @@ class SampledTrajectory:
         ramp = self.ramp_cycles
         if k >= ramp:
             k = ramp + (k - ramp) % self.period_cycles
-        out.th2, out.th5, out.w2, out.w5, out.a2, out.a5, out.x, out.y = self.table[k]
+        out.th2, out.th5, out.w2, out.w5, out.a2, out.a5, out.x, out.y, out.payload2, out.payload5 = self.table[k]
         return out
 
 

@@ -137,7 +137,7 @@ def test_payload_cases_within_1mm_and_the_approach_within_0_6s():
 def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped():
     state, ref = _state_and_ref()
     law = build_controller("fsmc", ROBOT, CONTROLLERS, 0.001)
-    ref.a2 = -50.0                      # a large regressor, of the sign that raises the estimate
+    ref.payload2 = -5.0                 # a large regressor (N·m/kg), of the sign that raises the estimate
     w2, state.w2 = state.w2, ref.w2 + 5.0   # s far outside the boundary layer (S = 2.5 rad/s)
     law.update(state, ref, ControlOutput())
     assert law.payload == 0.0 and law.coulomb2 == 0.0

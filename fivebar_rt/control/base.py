@@ -22,12 +22,17 @@ class JointState:
 
 
 class JointReference:
-    """Desired motor angles, their first two time derivatives, and the task point they reach."""
-    __slots__ = ("th2", "th5", "w2", "w5", "a2", "a5", "x", "y")
+    """Desired motor angles, their first two time derivatives, and the task point they reach.
 
-    def __init__(self, th2=0.0, th5=0.0, w2=0.0, w5=0.0, a2=0.0, a5=0.0, x=NAN, y=NAN):
+    payload2, payload5: the motor torques per kg of a point mass at the end-effector on this
+    reference motion, Jᵀ·p̈_d (N·m/kg; the adaptive payload term's regressor). A function of the
+    reference alone, so a repeating path tabulates it with the rest; 0 = no payload feedforward.
+    """
+    __slots__ = ("th2", "th5", "w2", "w5", "a2", "a5", "x", "y", "payload2", "payload5")
+
+    def __init__(self, th2=0.0, th5=0.0, w2=0.0, w5=0.0, a2=0.0, a5=0.0, x=NAN, y=NAN, payload2=0.0, payload5=0.0):
         self.th2, self.th5, self.w2, self.w5, self.a2, self.a5 = th2, th5, w2, w5, a2, a5
-        self.x, self.y = x, y
+        self.x, self.y, self.payload2, self.payload5 = x, y, payload2, payload5
 
 
 class ControlOutput:

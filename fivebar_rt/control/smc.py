@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import tanh
 
 from ..config import checked, non_negative, positive, required
 from ..model import FiveBar
-from ..model.kinematics import task_convective
 from .base import ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
 
@@ -58,13 +58,17 @@ class FSMCGains:
 class _SlidingBase:
     def __init__(self, robot: FiveBar, gains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
+        self.mass_and_bias = robot.mass_and_bias_at
+        self.lam, self.speed = gains.lambda_per_s, gains.approach_speed_radps
         # Discrete first-order low-passes with the configured cut-offs.
         self.sdot_alpha = 1.0 - math.exp(-2.0 * math.pi * gains.sdot_filter_hz * dt)
         self.dob_alpha = 1.0 - math.exp(-2.0 * math.pi * min(gains.disturbance_observer_hz, 0.05 / dt) * dt)
         self.gamma, self.payload_max = gains.payload_adaptation, gains.payload_max_kg
         self.gamma_f = gains.friction_adaptation
-        speed = gains.approach_speed_radps
-        self.error_band = speed / gains.lambda_per_s if speed else math.inf
+        self.payload_step, self.friction_step = self.gamma * dt, self.gamma_f * dt
+        self.adaptive = bool(self.gamma or self.gamma_f)
+        self.error_band = self.speed / self.lam if self.speed else math.inf
+        self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -79,87 +83,79 @@ class _SlidingBase:
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
-        a = self.applied
-        a[2], a[3], a[0], a[1] = a[0], a[1], tau2, tau5
+        if self.dob_alpha:   # only the disturbance observer reads them
+            a = self.applied
+            a[2], a[3], a[0], a[1] = a[0], a[1], tau2, tau5
         if abs(tau2 - self.commanded2) > CLIP_TOL_NM or abs(tau5 - self.commanded5) > CLIP_TOL_NM:
             self.clipped = 2
         elif self.clipped:
             self.clipped -= 1
 
     def _surface(self, state: JointState, ref: JointReference, out: ControlOutput):
-        lam = self.gains.lambda_per_s
-        ed2, ed5 = state.w2 - ref.w2, state.w5 - ref.w5
+        """s, ṡ and T̂ (with the estimates' torques) into `out`; one function, as the step's budget
+        is a few µs and every call and attribute lookup in it shows."""
+        lam, speed = self.lam, self.speed
+        w2, w5 = state.w2, state.w5
+        ed2, ed5 = w2 - ref.w2, w5 - ref.w5
         e2, e5 = state.th2 - ref.th2, state.th5 - ref.th5
-        speed = self.gains.approach_speed_radps
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
-            z2, z5 = math.tanh(lam * e2 / speed), math.tanh(lam * e5 / speed)
+            gain = self.approach_gain
+            z2, z5 = tanh(gain * e2), tanh(gain * e5)
             s2, s5 = ed2 + speed * z2, ed5 + speed * z5
             lam2, lam5 = lam * (1.0 - z2 * z2), lam * (1.0 - z5 * z5)
         else:
             s2, s5 = ed2 + lam * e2, ed5 + lam * e5
             lam2 = lam5 = lam
-        if self.prev_s2 is not None:
+        prev2 = self.prev_s2
+        if prev2 is not None:
             alpha, dt = self.sdot_alpha, self.dt
-            self.sdot2 += alpha * ((s2 - self.prev_s2) / dt - self.sdot2)
+            self.sdot2 += alpha * ((s2 - prev2) / dt - self.sdot2)
             self.sdot5 += alpha * ((s5 - self.prev_s5) / dt - self.sdot5)
         self.prev_s2, self.prev_s5 = s2, s5
         v2, v5 = ref.a2 - lam2 * ed2, ref.a5 - lam5 * ed5
-        m11, m12, m22, h2, h5 = self.robot.mass_and_bias_at(state.links, state.w2, state.w5)
+        m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
         p2 = p5 = 0.0
-        if self.gamma or self.gamma_f:
+        if self.adaptive:
             # Adapt only inside the boundary layer (outside it the law is still reaching) and with
-            # no clipped torque acting (the residual in s is then the limit's, not the model's). The
-            # friction estimate, the smallest term, learns only on the path (not on the approach,
-            # whose accelerations leave residuals in s that it would mistake for friction).
-            band, eb = self.band, self.error_band
+            # no clipped torque acting (the residual in s is then the limit's, not the model's).
+            band = self.band
             adapt = not self.clipped and -band < s2 < band and -band < s5 < band
             if self.gamma:
-                p2, p5 = self._payload(state, ref, s2, s5, adapt)
+                # Payload torque m·Y, Y = Jᵀp̈_d on the reference (desired compensation, tabulated
+                # with it); the estimate m takes one Slotine–Li gradient step.
+                y2, y5 = ref.payload2, ref.payload5
+                m = self.payload
+                if adapt:
+                    m -= self.payload_step * (s2 * y2 + s5 * y5)
+                    m = 0.0 if m < 0.0 else (self.payload_max if m > self.payload_max else m)
+                    self.payload = m
+                p2, p5 = m * y2, m * y5
             if self.gamma_f:
-                f2, f5 = self._coulomb(state, s2, s5, adapt and -eb < e2 < eb and -eb < e5 < eb)
-                p2, p5 = p2 + f2, p5 + f5
-        if self.dob_alpha and self.prev_w2 is not None:
-            # What neither the model nor the payload estimate explains.
-            dt, a = self.dt, self.applied
-            acc2, acc5 = (state.w2 - self.prev_w2) / dt, (state.w5 - self.prev_w5) / dt
-            self.disturbance2 += self.dob_alpha * (a[2] - (m11 * acc2 + m12 * acc5 + h2 + p2) - self.disturbance2)
-            self.disturbance5 += self.dob_alpha * (a[3] - (m12 * acc2 + m22 * acc5 + h5 + p5) - self.disturbance5)
-        self.prev_w2, self.prev_w5 = state.w2, state.w5
-        out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2 + self.disturbance2
-        out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5 + self.disturbance5
+                # Coulomb friction at the measured speed (friction opposes the actual motion, which on
+                # the approach is not the reference's). The estimate, the smallest term, learns only
+                # on the path: the approach's accelerations leave residuals in s it would take for friction.
+                r2, r5 = tanh(w2 / FRICTION_SMOOTHING_RADPS), tanh(w5 / FRICTION_SMOOTHING_RADPS)
+                c2, c5 = self.coulomb2, self.coulomb5
+                eb = self.error_band
+                if adapt and -eb < e2 < eb and -eb < e5 < eb:
+                    step = self.friction_step
+                    c2, c5 = c2 - step * s2 * r2, c5 - step * s5 * r5
+                    c2, c5 = c2 if c2 > 0.0 else 0.0, c5 if c5 > 0.0 else 0.0
+                    self.coulomb2, self.coulomb5 = c2, c5
+                p2, p5 = p2 + c2 * r2, p5 + c5 * r5
+        if self.dob_alpha:
+            if self.prev_w2 is not None:
+                # What neither the model nor the estimates explain.
+                dt, a = self.dt, self.applied
+                acc2, acc5 = (w2 - self.prev_w2) / dt, (w5 - self.prev_w5) / dt
+                self.disturbance2 += self.dob_alpha * (a[2] - (m11 * acc2 + m12 * acc5 + h2 + p2) - self.disturbance2)
+                self.disturbance5 += self.dob_alpha * (a[3] - (m12 * acc2 + m22 * acc5 + h5 + p5) - self.disturbance5)
+            self.prev_w2, self.prev_w5 = w2, w5
+            p2, p5 = p2 + self.disturbance2, p5 + self.disturbance5
+        out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
+        out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5
-
-    def _payload(self, state: JointState, ref: JointReference, s2: float, s5: float, adapt: bool):
-        """Torque (T2, T5) of the estimated tool payload on the reference motion, after one
-        adaptation step of the estimate (Slotine–Li gradient) if `adapt`."""
-        ls, g = state.links, self.robot.geometry
-        l2, l3 = g.l2, g.l3
-        # Payload torque = m·Jᵀ·(J·q̈_d + J̇·q̇_d): linear in m, on the reference (desired compensation).
-        jx2, jy2 = -l2 * ls.s2 - l3 * ls.s3 * ls.d32, l2 * ls.c2 + l3 * ls.c3 * ls.d32
-        jx5, jy5 = -l3 * ls.s3 * ls.d35, l3 * ls.c3 * ls.d35
-        ax, ay = task_convective(g, ls, ref.w2, ref.w5)
-        ax += jx2 * ref.a2 + jx5 * ref.a5
-        ay += jy2 * ref.a2 + jy5 * ref.a5
-        y2, y5 = jx2 * ax + jy2 * ay, jx5 * ax + jy5 * ay
-        m = self.payload
-        if adapt:
-            m -= self.gamma * self.dt * (s2 * y2 + s5 * y5)
-            m = 0.0 if m < 0.0 else (self.payload_max if m > self.payload_max else m)
-            self.payload = m
-        return m * y2, m * y5
-
-    def _coulomb(self, state: JointState, s2: float, s5: float, adapt: bool):
-        """Estimated Coulomb friction torque (T2, T5) at the estimated speed, after one adaptation
-        step if `adapt`. The measured speed, not the reference's: friction opposes the actual
-        motion, which on the approach is not the reference's."""
-        r2, r5 = math.tanh(state.w2 / FRICTION_SMOOTHING_RADPS), math.tanh(state.w5 / FRICTION_SMOOTHING_RADPS)
-        c2, c5 = self.coulomb2, self.coulomb5
-        if adapt:
-            step = self.gamma_f * self.dt
-            c2, c5 = max(0.0, c2 - step * s2 * r2), max(0.0, c5 - step * s5 * r5)
-            self.coulomb2, self.coulomb5 = c2, c5
-        return c2 * r2, c5 * r5
 
 
 class SlidingMode(_SlidingBase):
@@ -168,14 +164,15 @@ class SlidingMode(_SlidingBase):
     def __init__(self, robot: FiveBar, gains: SMCGains, dt: float):
         super().__init__(robot, gains, dt)
         self.band = gains.phi_radps
+        self.k, self.phi = gains.k_nm, gains.phi_radps
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
-        k, phi = self.gains.k_nm, self.gains.phi_radps
-        out.switch2 = -k * math.tanh(out.s2 / phi)
-        out.switch5 = -k * math.tanh(out.s5 / phi)
-        out.tau2 = self.commanded2 = out.tau_hat2 + out.switch2
-        out.tau5 = self.commanded5 = out.tau_hat5 + out.switch5
+        k, phi = self.k, self.phi
+        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
+        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
+        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out
 
 
@@ -185,13 +182,14 @@ class FuzzySlidingMode(_SlidingBase):
     def __init__(self, robot: FiveBar, gains: FSMCGains, dt: float, fuzzy=None):
         super().__init__(robot, gains, dt)
         self.band = gains.s_range_radps
+        self.kf, self.s_range, self.sdot_range = gains.kf_nm, gains.s_range_radps, gains.sdot_range_radps2
         self.fuzzy = (fuzzy or paper_fuzzy()).surface()
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
-        g, fuzzy = self.gains, self.fuzzy
-        out.switch2 = g.kf_nm * fuzzy(out.s2 / g.s_range_radps, out.sdot2 / g.sdot_range_radps2)
-        out.switch5 = g.kf_nm * fuzzy(out.s5 / g.s_range_radps, out.sdot5 / g.sdot_range_radps2)
-        out.tau2 = self.commanded2 = out.tau_hat2 + out.switch2
-        out.tau5 = self.commanded5 = out.tau_hat5 + out.switch5
+        kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self.fuzzy
+        out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
+        out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
+        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out

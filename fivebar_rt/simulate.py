@@ -70,9 +70,8 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
                        motors.torque_limit_nm)
 
     cycles = int(round(scenario.duration_s / dt)) + 1
-    columns = {name: [0.0] * cycles for name in RECORDED}
-    (c_t, c_th2, c_th5, c_w2, c_w5, c_r2, c_r5, c_x, c_y, c_xr, c_yr,
-     c_tau2, c_tau5, c_s2, c_s5, c_sd2, c_sd5, c_sat, c_wr2, c_wr5, c_ar2, c_ar5) = (columns[n] for n in RECORDED)
+    rows = []   # one tuple per cycle in RECORDED's order: half the cost of a store per column
+    record = rows.append
     state, ref = step.state, step.ref
     encoder, compute, advance = plant.encoder_angles, step.compute, plant.step
     applied2 = applied5 = 0.0
@@ -86,11 +85,9 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
             out = compute(t, th2, th5)
             advance(applied2, applied5)             # last cycle's torque acts now: one period of delay
             applied2, applied5 = out.tau2, out.tau5
-            c_t[k], c_th2[k], c_th5[k], c_w2[k], c_w5[k] = t, th2, th5, state.w2, state.w5
-            c_r2[k], c_r5[k], c_x[k], c_y[k], c_xr[k], c_yr[k] = ref.th2, ref.th5, step.x, step.y, ref.x, ref.y
-            c_tau2[k], c_tau5[k], c_s2[k], c_s5[k] = out.tau2, out.tau5, out.s2, out.s5
-            c_sd2[k], c_sd5[k], c_sat[k] = out.sdot2, out.sdot5, step.saturated
-            c_wr2[k], c_wr5[k], c_ar2[k], c_ar5[k] = ref.w2, ref.w5, ref.a2, ref.a5
+            record((t, th2, th5, state.w2, state.w5, ref.th2, ref.th5, step.x, step.y, ref.x, ref.y,
+                    out.tau2, out.tau5, out.s2, out.s5, out.sdot2, out.sdot5, step.saturated,
+                    ref.w2, ref.w5, ref.a2, ref.a5))
             if on_cycle is not None:
                 on_cycle(k, step)
             if progress is not None and k % report_every == 0:
@@ -101,7 +98,9 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     wall = time.perf_counter() - started
     if progress is not None:
         progress(1.0)
-    return SimulationRun(scenario, controller_name, {n: np.asarray(v) for n, v in columns.items()}, wall)
+    data = dict(zip(RECORDED, np.array(rows, dtype=float).reshape(-1, len(RECORDED)).T.copy()))
+    data["saturated"] = data["saturated"].astype(np.int64)
+    return SimulationRun(scenario, controller_name, data, wall)
 
 
 def log_config(run: SimulationRun, robot_config: RobotConfig, controllers: ControllersConfig) -> dict:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from .kinematics import Geometry, LinkState, convective
+from .kinematics import Geometry, LinkState
 
 
 class Inertia(NamedTuple):
@@ -58,9 +58,17 @@ def mass_and_bias(g: Geometry, k: Inertia, ls: LinkState, w2, w5):
     the lumped constants; the products of unit vectors are the cosines and
     sines of th3 − th2 and th4 − th5.
     """
-    c2, s2, c3, s3, c4, s4, c5, s5, _, _, _, d32, d35, d42, d45 = ls
+    _, l2, l3, l4, l5 = g
+    c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
     jm2, jm5, i3, i4, k3, k4, q2, q3, q4, q5, gx, gy = k
-    w3, w4, a3, a4 = convective(g, ls, w2, w5)
+    # `kinematics.convective` written in: its call and second unpacking of the link state are a
+    # seventh of this function's time on the control step.
+    w3 = d32 * w2 + d35 * w5
+    w4 = d42 * w2 + d45 * w5
+    u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
+    rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
+    ry = u2 * s2 + u3 * s3 - u5 * s5 - u4 * s4
+    a3, a4 = (rx * c4 + ry * s4) / (l3 * det), (rx * c3 + ry * s3) / (l4 * det)
     c23, s23 = c2 * c3 + s2 * s3, c2 * s3 - s2 * c3
     c54, s54 = c5 * c4 + s5 * s4, c5 * s4 - s5 * c4
     k3c, k4c = k3 * c23, k4 * c54

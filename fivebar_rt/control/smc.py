@@ -86,7 +86,8 @@ class _SlidingBase:
         if self.dob_alpha:   # only the disturbance observer reads them
             a = self.applied
             a[2], a[3], a[0], a[1] = a[0], a[1], tau2, tau5
-        if abs(tau2 - self.commanded2) > CLIP_TOL_NM or abs(tau5 - self.commanded5) > CLIP_TOL_NM:
+        d2, d5 = tau2 - self.commanded2, tau5 - self.commanded5
+        if d2 > CLIP_TOL_NM or d2 < -CLIP_TOL_NM or d5 > CLIP_TOL_NM or d5 < -CLIP_TOL_NM:   # abs() is a call
             self.clipped = 2
         elif self.clipped:
             self.clipped -= 1

@@ -260,6 +260,19 @@ def test_link_state_is_a_link_state_named_tuple():
     assert repr(ls).startswith("LinkState(c2=")
 
 
+def test_link_state_from_angles_matches_the_one_from_inverse_kinematics():
+    """`link_state` (angles, its own copy of the circle intersection) and `inverse_state` (points)
+    give the same link state over the workspace."""
+    from fivebar_rt.model.kinematics import inverse_state, link_state
+    g, (side_a, side_b) = ROBOT.geometry, ROBOT.working_sides
+    for x in np.linspace(0.06, 0.25, 9):
+        for y in np.linspace(0.25, 0.42, 9):
+            th2, th5, from_points = inverse_state(g, x, y, side_a, side_b)
+            from_angles = link_state(g, th2, th5, ROBOT.assembly)
+            assert from_angles == pytest.approx(from_points, rel=1e-9, abs=1e-12)
+            assert (from_angles.px, from_angles.py) == pytest.approx((x, y), abs=1e-12)
+
+
 def test_assembly_tracker_keeps_the_mode_it_is_in():
     """The tracker starts in the configured mode and then follows whichever
     solution is nearer the previous point: seeded near the mirror solution it

@@ -105,18 +105,44 @@ class LinkState(NamedTuple):
 
 def link_state(g: Geometry, th2, th5, assembly, near=None) -> LinkState:
     """All link directions at (th2, th5) in the given assembly mode, or, with
-    `near` = (x, y), in whichever mode puts P nearer that point (continuity)."""
+    `near` = (x, y), in whichever mode puts P nearer that point (continuity).
+
+    `passive_joint` and `_from_points` written in (the control step's and the plant's hottest
+    function: the two calls were a sixth of its time); a test holds it equal to `inverse_state`.
+    """
     l1, l2, l3, l4, l5 = g
     c2, s2, c5, s5 = math.cos(th2), math.sin(th2), math.cos(th5), math.sin(th5)
     ax, ay = l2 * c2, l2 * s2
     bx, by = l1 + l5 * c5, l5 * s5
+    dx, dy = bx - ax, by - ay
     if near is not None:
         # The two modes' points mirror each other across the line A -> B, so the
         # nearer one is on near's side of it (a tie keeps the given mode).
-        if ((bx - ax) * (near[1] - ay) - (by - ay) * (near[0] - ax)) * assembly < 0.0:
+        if (dx * (near[1] - ay) - dy * (near[0] - ax)) * assembly < 0.0:
             assembly = -assembly
-    px, py = passive_joint(ax, ay, bx, by, l3, l4, assembly)
-    return _from_points(g, c2, s2, c5, s5, ax, ay, bx, by, px, py)
+    # P: the circle of radius l3 about A meets that of radius l4 about B.
+    d2 = dx * dx + dy * dy
+    d = math.sqrt(d2)
+    if d == 0.0:
+        raise KinematicsError("coincident circle centres")
+    a = (l3 * l3 - l4 * l4 + d2) / (2.0 * d)
+    h2 = l3 * l3 - a * a
+    if h2 < 0.0:
+        raise KinematicsError("circles of radius {:g} and {:g} at distance {:g} m do not meet", l3, l4, d)
+    h = assembly * math.sqrt(h2)
+    ux, uy = dx / d, dy / d
+    px, py = ax + a * ux - h * uy, ay + a * uy + h * ux
+    c3, s3 = (px - ax) / l3, (py - ay) / l3
+    c4, s4 = (px - bx) / l4, (py - by) / l4
+    det = c3 * s4 - s3 * c4
+    if det == 0.0:
+        raise KinematicsError("parallel singularity: links 3 and 4 aligned")
+    r3, r4 = 1.0 / (l3 * det), 1.0 / (l4 * det)
+    d32 = -l2 * (c2 * s4 - s2 * c4) * r3
+    d35 = l5 * (c5 * s4 - s5 * c4) * r3
+    d42 = -l2 * (c2 * s3 - s2 * c3) * r4
+    d45 = l5 * (c5 * s3 - s5 * c3) * r4
+    return _new_tuple(LinkState, (c2, s2, c3, s3, c4, s4, c5, s5, px, py, det, d32, d35, d42, d45))
 
 
 def inverse_state(g: Geometry, x, y, side_a, side_b):

@@ -43,7 +43,7 @@ def _tuple_new(cls, values):
     return None
 
 
-for _fn in (kinematics.passive_joint, kinematics.link_state, kinematics._from_points,
+for _fn in (kinematics.link_state,
             dynamics.mass_and_bias, dynamics.accelerations, plant.motor_accelerations, plant.rk4):
     register_jitable(_fn)
 

@@ -1,11 +1,15 @@
 """Cost of one control step (estimate + reference + law, no I/O).
 
-    .venv/bin/python benchmarks/bench_control.py [--samples 20000] [--no-write]
+    .venv/bin/python benchmarks/bench_control.py [--samples 20000] [--rounds 5] [--no-write]
 
 Reports median and p99 per call, next to baselines measured in the same run
 (the machine is shared and noisy: the ratios matter more than the absolutes):
 a bare Python call doing 60 float multiply-adds, and numpy's 2×2 solve, which
 is what a numpy implementation of the law would pay at least twice per cycle.
+The rows are timed in rounds (a slice of every row per round), so a burst of
+other work hits every row alike. Each control step is fed the measured angles
+of a closed-loop simulation of its own law (fig4-circle-mismatch), cycle by
+cycle: the step on the path, estimates learning, as in the loop.
 Writes docs/performance.md up to its "Offline simulation speed" section, which
 benchmarks/bench_sim.py writes, unless --no-write.
 """
@@ -29,22 +33,29 @@ from fivebar_rt.control.fuzzy import paper_fuzzy
 from fivebar_rt.cycle import ControlStep
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.scenario import named_scenario
+from fivebar_rt.simulate import simulate
 from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "performance.md"
 SIM_SECTION = "## Offline simulation speed"     # bench_sim.py's part of the page, kept as it is
 
 
-def timed(fn, samples):
-    out = np.empty(samples)
+def timed(rows, samples, rounds):
+    """{name: (median, p99) µs per call} of each (name, fn) row, `fn(i)` called `samples` times in
+    `rounds` rounds over all rows."""
+    per_round = samples // rounds
+    times = {name: np.empty(per_round * rounds) for name, _ in rows}
     clock = time.perf_counter_ns
-    gc.disable()
-    for i in range(samples):
-        t0 = clock()
-        fn(i)
-        out[i] = clock() - t0
-    gc.enable()
-    return np.median(out) / 1e3, np.percentile(out, 99) / 1e3
+    for r in range(rounds):
+        for name, fn in rows:
+            out = times[name]
+            gc.disable()
+            for i in range(r * per_round, (r + 1) * per_round):
+                t0 = clock()
+                fn(i)
+                out[i] = clock() - t0
+            gc.enable()
+    return {name: (np.median(t) / 1e3, np.percentile(t, 99) / 1e3) for name, t in times.items()}
 
 
 def bare_python(_i, a=1.0001, b=0.9999):
@@ -58,39 +69,47 @@ def bare_python(_i, a=1.0001, b=0.9999):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=20000)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args(argv)
     robot_config = load_robot_config(CONFIG_DIR / "robot.yaml")
     controllers = load_controllers(CONFIG_DIR / "controllers.yaml")
     robot = FiveBar(robot_config.robot)
-    path = TaskPath(named_scenario("fig4-circle").path)
-    rows = [("baseline: bare Python, 60 multiply-adds", *timed(bare_python, args.samples))]
+    scenario = named_scenario("fig4-circle-mismatch")
+    path = TaskPath(scenario.path)
     m = np.array([[0.03, 0.01], [0.01, 0.03]])
     v = np.array([0.1, 0.2])
-    rows.append(("baseline: numpy.linalg.solve of one 2×2", *timed(lambda i: np.linalg.solve(m, v), args.samples)))
     surface = paper_fuzzy().surface()
-    rows.append(("fuzzy fast path (one axis)", *timed(lambda i: surface(0.3 * math.sin(i), 0.2), args.samples)))
     th2, th5 = robot.inverse_kinematics(0.2, 0.37)
     step = ControlStep(robot, build_controller("ctc", robot, controllers, 0.001), joint_trajectory(robot, path, 0.001),
                        0.001, controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
     reference, ref = step.trajectory.reference, JointReference()
     observe, track = step.observer2.update, step.assembly.update
     links = robot.link_state(th2, th5)
-    rows += [
-        ("part: joint reference (SampledTrajectory)", *timed(lambda i: reference(i * 0.001, ref), args.samples)),
-        ("part: one velocity observer", *timed(lambda i: observe(th2 + 1e-5 * (i % 7), 0.1), args.samples)),
-        ("part: link state with assembly tracking", *timed(lambda i: track(th2 + 1e-5 * (i % 7), th5), args.samples)),
-        ("part: mass matrix and bias", *timed(lambda i: robot.mass_and_bias_at(links, 0.3, -0.2), args.samples)),
+    rows = [
+        ("baseline: bare Python, 60 multiply-adds", bare_python),
+        ("baseline: numpy.linalg.solve of one 2×2", lambda i: np.linalg.solve(m, v)),
+        ("fuzzy fast path (one axis)", lambda i: surface(0.3 * math.sin(i), 0.2)),
+        ("part: joint reference (SampledTrajectory)", lambda i: reference(i * 0.001, ref)),
+        ("part: one velocity observer", lambda i: observe(th2 + 1e-5 * (i % 7), 0.1)),
+        ("part: link state with assembly tracking", lambda i: track(th2 + 1e-5 * (i % 7), th5)),
+        ("part: mass matrix and bias", lambda i: robot.mass_and_bias_at(links, 0.3, -0.2)),
     ]
     for name in ("ctc", "smc", "fsmc"):
-        law = build_controller(name, robot, controllers, 0.001)
-        step = ControlStep(robot, law, joint_trajectory(robot, path, 0.001), 0.001,
+        run = simulate(robot_config, controllers, scenario, name, compiled=False)   # no numba here
+        angles = list(zip(run.data["th2"].tolist(), run.data["th5"].tolist()))
+        law = build_controller(name, robot, controllers, scenario.dt_s)
+        step = ControlStep(robot, law, joint_trajectory(robot, path, scenario.dt_s), scenario.dt_s,
                            controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
 
-        def one(i, step=step):
-            step.compute(i * 0.001, th2 + 1e-5 * (i % 7), th5 - 1e-5 * (i % 5))
-        one(0)
-        rows.append((f"control step, {name} (estimate + reference + law + limits)", *timed(one, args.samples)))
+        def one(i, step=step, angles=angles, cycles=len(angles)):
+            k = i % cycles
+            if k == 0:
+                step.reset()
+            step.compute(k * 0.001, *angles[k])
+        rows.append((f"control step, {name} (estimate + reference + law + limits)", one))
+    results = timed(rows, args.samples, args.rounds)
+    rows = [(what, *results[what]) for what, _ in rows]
 
     base = rows[0][1]
     lines = ["| what | median (µs) | p99 (µs) | median / bare-Python baseline |", "|---|---|---|---|"]
@@ -106,9 +125,12 @@ def main(argv=None):
             f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, "
             f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} from other work) with",
             "",
-            "    .venv/bin/python benchmarks/bench_control.py",
+            f"    .venv/bin/python benchmarks/bench_control.py --samples {args.samples} --rounds {args.rounds}",
             "",
-            f"{args.samples} calls per row, gc disabled during timing, median and p99 per call. The baselines "
+            f"{args.samples} calls per row in {args.rounds} rounds over all rows (a burst of other work hits "
+            "every row alike), gc disabled during timing, median and p99 per call. Each control step row "
+            "replays, cycle by cycle, the measured angles of a closed-loop simulation of its own law on "
+            "fig4-circle-mismatch (on the path, the estimates learning: the loop's common case). The baselines "
             "(first two rows) are measured in the same run: a bare Python function of 60 float multiply-adds "
             "(how fast this interpreter is right now), and one numpy 2×2 solve (a numpy version of the law "
             "would pay at least two of those per cycle: DESIGN §7).",

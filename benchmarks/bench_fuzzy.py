@@ -105,19 +105,22 @@ def error_table(rng) -> str:
     exact = system.infer_array(s, sdot)
     pairs = list(zip(s.tolist(), sdot.tolist()))
     lines = [
-        "| steps between peaks | nodes per axis | table entries (moment, area) | build + measure (s) | `max_error` | "
-        "largest error at 100k random points |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| steps between peaks | nodes per axis | table entries (moment, area) | build (s) | measure `max_error` (s) | "
+        "`max_error` | largest error at 100k random points |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for steps in (16, 24, DEFAULT_STEPS_BETWEEN_PEAKS, 48):
         start = time.perf_counter()
         surface = FuzzySurface(system, steps)
         build = time.perf_counter() - start
+        start = time.perf_counter()
+        max_error = surface.max_error     # measured on first read
+        measure = time.perf_counter() - start
         nodes = steps * (len(system.peaks) - 1) + 1
         random_error = np.abs(np.array([surface(a, b) for a, b in pairs]) - exact).max()
         mark = " (default)" if steps == DEFAULT_STEPS_BETWEEN_PEAKS else ""
-        lines.append(f"| {steps}{mark} | {nodes} | {2 * nodes * nodes} | {build:.2f} | "
-                     f"{surface.max_error:.2e} | {random_error:.2e} |")
+        lines.append(f"| {steps}{mark} | {nodes} | {2 * nodes * nodes} | {build:.3f} | {measure:.2f} | "
+                     f"{max_error:.2e} | {random_error:.2e} |")
     return "\n".join(lines)
 
 

@@ -268,7 +268,7 @@ class FuzzySurface:
     """
 
     __slots__ = ("system", "steps_between_peaks", "_max_error", "_nodes", "_inv_steps", "_bins_per_unit",
-                 "_cell_below", "_upper", "_stride", "_crease_parity", "_nodal")
+                 "_cell_below", "_upper", "_stride", "_crease_parity", "_moment", "_area")
 
     def __init__(self, system: FuzzySystem, steps_between_peaks: int = DEFAULT_STEPS_BETWEEN_PEAKS):
         if not isinstance(steps_between_peaks, int) or steps_between_peaks < 2 or steps_between_peaks % 2:
@@ -295,8 +295,8 @@ class FuzzySurface:
         # one parallel to s = -ṡ.
         half = steps_between_peaks // 2
         self._crease_parity = [(cell // half) & 1 for cell in range(len(nodes) - 1)]
-        # (moment, area) per node: one lookup for both.
-        self._nodal = list(zip(moment.ravel().tolist(), area.ravel().tolist()))
+        self._moment = moment.ravel().tolist()
+        self._area = area.ravel().tolist()
         self._max_error = None
 
     @property
@@ -334,9 +334,10 @@ class FuzzySurface:
             w_a, k_a, w_b, k_b, w_c, k_c = 1.0 - u - v, k00, u, k00 + 1, v, k00 + stride
         else:
             w_a, k_a, w_b, k_b, w_c, k_c = u + v - 1.0, k11, 1.0 - v, k00 + 1, 1.0 - u, k00 + stride
-        nodal = self._nodal
-        (m_a, a_a), (m_b, a_b), (m_c, a_c) = nodal[k_a], nodal[k_b], nodal[k_c]
-        return (w_a * m_a + w_b * m_b + w_c * m_c) / (w_a * a_a + w_b * a_b + w_c * a_c)
+        moment, area = self._moment, self._area
+        return (w_a * moment[k_a] + w_b * moment[k_b] + w_c * moment[k_c]) / (
+            w_a * area[k_a] + w_b * area[k_b] + w_c * area[k_c]
+        )
 
     infer = __call__
 

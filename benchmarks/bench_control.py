@@ -1,6 +1,6 @@
 """Cost of one control step (estimate + reference + law, no I/O).
 
-    .venv/bin/python benchmarks/bench_control.py [--samples 20000] [--rounds 5] [--no-write]
+    .venv/bin/python benchmarks/bench_control.py [--samples 20000] [--rounds 5] [--cpu N] [--no-write]
 
 Reports median and p99 per call, next to baselines measured in the same run
 (the machine is shared and noisy: the ratios matter more than the absolutes):
@@ -71,7 +71,10 @@ def main(argv=None):
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--cpu", type=int, help="run on this CPU only (away from a real-time process on another)")
     args = parser.parse_args(argv)
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
     robot_config = load_robot_config(CONFIG_DIR / "robot.yaml")
     controllers = load_controllers(CONFIG_DIR / "controllers.yaml")
     robot = FiveBar(robot_config.robot)
@@ -125,7 +128,8 @@ def main(argv=None):
             f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, "
             f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} from other work) with",
             "",
-            f"    .venv/bin/python benchmarks/bench_control.py --samples {args.samples} --rounds {args.rounds}",
+            f"    .venv/bin/python benchmarks/bench_control.py --samples {args.samples} --rounds {args.rounds}"
+            + (f" --cpu {args.cpu}" if args.cpu is not None else ""),
             "",
             f"{args.samples} calls per row in {args.rounds} rounds over all rows (a burst of other work hits "
             "every row alike), gc disabled during timing, median and p99 per call. Each control step row "

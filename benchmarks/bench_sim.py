@@ -1,7 +1,7 @@
 """Offline simulation speed: real-time factor of `simulate()` with the compiled and the pure-Python plant,
 and what the compiled plant costs to start.
 
-    .venv/bin/python benchmarks/bench_sim.py [--scenario fig4-circle-mismatch] [--repeats 5] [--no-write]
+    .venv/bin/python benchmarks/bench_sim.py [--scenario fig4-circle-mismatch] [--repeats 5] [--cpu N] [--no-write]
 
 `repeats` rounds; each round runs every controller with the compiled and then the pure plant, each run
 after a bare-Python baseline (the same 60 multiply-adds as bench_control.py), so a busy machine shows
@@ -121,7 +121,10 @@ def main(argv=None):
     parser.add_argument("--scenario", default="fig4-circle-mismatch")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--cpu", type=int, help="run on this CPU only (away from a real-time process on another)")
     args = parser.parse_args(argv)
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
     robot, controllers = load_robot_config(CONFIG_DIR / "robot.yaml"), load_controllers(CONFIG_DIR / "controllers.yaml")
     scenario = named_scenario(args.scenario)
     cycles = int(round(scenario.duration_s / scenario.dt_s)) + 1
@@ -165,7 +168,8 @@ def main(argv=None):
         f"{platform.python_version()}, numba {__import__('numba').__version__}, load average {load:.1f} "
         "from other work) with",
         "",
-        f"    .venv/bin/python benchmarks/bench_sim.py --scenario {args.scenario} --repeats {args.repeats}",
+        f"    .venv/bin/python benchmarks/bench_sim.py --scenario {args.scenario} --repeats {args.repeats}"
+        + (f" --cpu {args.cpu}" if args.cpu is not None else ""),
         "",
         f"Scenario {args.scenario}: {scenario.duration_s:g} s at {scenario.dt_s * 1e3:g} ms ({cycles} cycles), "
         f"one process, one core. {args.repeats} runs per row, in rounds over every row; bare-Python "

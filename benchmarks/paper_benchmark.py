@@ -133,13 +133,14 @@ def main(argv=None):
     controllers = args.controllers.split(",")
     overrides = _overrides(args.set)
     jobs = [(n, c, overrides) for n in names for c in controllers]
+    load = os.getloadavg()[0]
     started = time.perf_counter()
-    results, speeds = {}, []
+    results, speeds = {}, {c: [] for c in controllers}
     with multiprocessing.Pool(args.jobs) as pool:
         for i, (s, c, m, speed) in enumerate(pool.imap_unordered(run_case, jobs), 1):
             results[(s, c)] = m
             if named_scenario(s).dt_s == 0.001 and math.isfinite(speed):
-                speeds.append(speed)
+                speeds[c].append(speed)
             print(f"\r{i}/{len(jobs)}", end="", file=sys.stderr, flush=True)
     wall = time.perf_counter() - started
     print(file=sys.stderr)
@@ -153,13 +154,13 @@ def main(argv=None):
     for c in controllers:
         misses = shortfalls(results, c)
         print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
-    print(f"{len(jobs)} runs in {wall:.0f} s on {args.jobs} processes; "
-          f"1 ms runs at median {np.median(speeds):.0f}× real time per process")
+    print(f"{len(jobs)} runs in {wall:.0f} s on {args.jobs} processes; 1 ms runs at median "
+          + ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v) + " real time per process")
     if not args.no_write and not parts:
-        write_doc(results, controllers, table, checks, speeds, wall, args.jobs)
+        write_doc(results, controllers, table, checks, speeds, wall, args.jobs, load)
 
 
-def write_doc(results, controllers, table, checks, speeds, wall, jobs):
+def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
     img = DOCS / "img"
     img.mkdir(parents=True, exist_ok=True)
     robot = load_robot_config(CONFIG_DIR / "robot.yaml")
@@ -188,8 +189,11 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs):
         "",
         *[f"- {'PASS' if ok else 'FAIL'} — {text}: {detail}" for text, ok, detail in checks],
         "",
-        f"Offline simulation speed at 1 ms: median {np.median(speeds):.0f}× real time per process "
-        f"(p10 {np.percentile(speeds, 10):.0f}×, one core each).",
+        "Offline simulation speed of these runs at 1 ms, real time per process, median (p10): "
+        + ", ".join(f"{c} {np.median(v):.0f}× ({np.percentile(v, 10):.0f}×)" for c, v in speeds.items() if v)
+        + f" (load average {load:.1f} when the runs began). {jobs} worker processes share {os.cpu_count()} vCPUs "
+        "with whatever else runs, so this is throughput under contention; the speed of one simulation on a core "
+        "of its own is `benchmarks/bench_sim.py`'s (docs/performance.md, \"Offline simulation speed\").",
         "",
         "## The gain sets, and what the sweeps behind them showed",
         "",
@@ -202,8 +206,11 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs):
         "- Payload at 2× speed (lemniscate peaks of 2.3 mm, 3.6–3.9 s to stay within 1 mm): the 0.5 kg payload "
         "is ≈ 0.85 N·m the model does not know, varying with the path at 0.7–1.3 Hz; a 4 Hz low-pass of the "
         "residual lags it, and a boundary-layer gain that is stable at 5 ms cannot hold it under 1 mm. Fix: an "
-        "adaptive payload mass (Slotine–Li, `payload_adaptation`): the payload torque is m·Jᵀ(J·q̈_d + J̇·q̇_d), "
-        "linear in m, so once m is learned it is fed forward with no lag. Worst payload RMS 1.15 → 0.27 mm.",
+        "adaptive payload mass (Slotine–Li, `payload_adaptation`): the payload torque is m·J(q_d)ᵀ·p̈_d, "
+        "linear in m, so once m is learned it is fed forward with no lag. Worst payload RMS 1.15 → 0.27 mm. "
+        "The regressor is on the reference pose and motion (desired compensation, tabulated with the path: "
+        "≈ 1.6 µs less per cycle than with the Jacobian at the measured pose, which learned a better mass on "
+        "the 13 cm approach: the lemniscate at 2× with payload now takes 0.57 s instead of 0.44 s; docs/model.md).",
         "- 13 cm off, the line (0.60 s): the disturbance observer slowed the approach (0.555 s without it), and "
         "with s = ė + λe the −Mλė term of T̂ brakes the robot to k/(Mλ) rad/s far from the path. Fix: the "
         "approach surface s = ė + v·tanh(λe/v) (`approach_speed_radps`; the paper's surface near the path), and "

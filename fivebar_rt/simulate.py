@@ -73,7 +73,8 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     rows = []   # one tuple per cycle in RECORDED's order: half the cost of a store per column
     record = rows.append
     state, ref = step.state, step.ref
-    encoder, compute, advance = plant.encoder_angles, step.compute, plant.step
+    compute, advance = step.compute, plant.step_and_read
+    th2, th5 = plant.encoder_angles()
     applied2 = applied5 = 0.0
     report_every = max(1, cycles // 20)
     started = time.perf_counter()
@@ -81,13 +82,12 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     try:
         for k in range(cycles):
             t = k * dt
-            th2, th5 = encoder()
             out = compute(t, th2, th5)
-            advance(applied2, applied5)             # last cycle's torque acts now: one period of delay
-            applied2, applied5 = out.tau2, out.tau5
             record((t, th2, th5, state.w2, state.w5, ref.th2, ref.th5, step.x, step.y, ref.x, ref.y,
                     out.tau2, out.tau5, out.s2, out.s5, out.sdot2, out.sdot5, step.saturated,
                     ref.w2, ref.w5, ref.a2, ref.a5))
+            th2, th5 = advance(applied2, applied5)   # last cycle's torque acts now: one period of delay
+            applied2, applied5 = out.tau2, out.tau5
             if on_cycle is not None:
                 on_cycle(k, step)
             if progress is not None and k % report_every == 0:

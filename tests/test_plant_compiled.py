@@ -37,8 +37,10 @@ def test_compiled_plant_agrees_with_pure_python_over_many_steps(dt):
     worst, travelled = 0.0, 0.0
     for k in range(3000):
         torques = pd_torques(pure, k)
-        pure.step(*torques)
-        fast.step(*torques)
+        read = pure.step_and_read(*torques)
+        assert read == pure.encoder_angles()
+        read = fast.step_and_read(*torques)
+        assert read == fast.encoder_angles()   # quantised inside the compiled call, as Python does
         for a, b in ((pure.th2, fast.th2), (pure.th5, fast.th5), (pure.w2, fast.w2), (pure.w5, fast.w5)):
             worst = max(worst, abs(a - b) / max(abs(a), 1e-9))
         travelled = max(travelled, abs(pure.th2 - math.radians(100)))

@@ -185,10 +185,11 @@ class FuzzySlidingMode(_SlidingBase):
         self.band = gains.s_range_radps
         self.kf, self.s_range, self.sdot_range = gains.kf_nm, gains.s_range_radps, gains.sdot_range_radps2
         self.fuzzy = (fuzzy or paper_fuzzy()).surface()
+        self._fuzzy = self.fuzzy.infer   # a bound method: calling the instance goes through its __call__ slot, slower
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
-        kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self.fuzzy
+        kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
         out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
         out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2

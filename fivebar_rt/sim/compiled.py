@@ -48,17 +48,22 @@ for _fn in (kinematics.link_state,
     register_jitable(_fn)
 
 
-def pack(robot: FiveBar, forces: plant.Forces, h: float, substeps: int) -> np.ndarray:
+def pack(robot: FiveBar, forces: plant.Forces, h: float, substeps: int, counts_per_rad: float) -> np.ndarray:
     """The float array `rk4_packed` reads: geometry, inertia, forces in field order, then the
-    assembly mode, the RK4 step h (s) and the sub-steps per call."""
-    return np.array([*robot.geometry, *robot.inertia, *forces, robot.assembly, h, substeps], dtype=np.float64)
+    assembly mode, the RK4 step h (s), the sub-steps per call and the encoder's counts per radian."""
+    return np.array([*robot.geometry, *robot.inertia, *forces, robot.assembly, h, substeps, counts_per_rad],
+                    dtype=np.float64)
 
 
 def _rk4_packed(p, q2, q5, v2, v5, time, t2, t5):
+    """`plant.rk4`, then the encoder angles of the new state as `Plant.encoder_angles` quantises them
+    (numba's round() is Python's, half to even)."""
     g = kinematics.Geometry(p[0], p[1], p[2], p[3], p[4])
     k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16])
     f = plant.Forces(p[17], p[18], p[19], p[20], p[21])
-    return plant.rk4(g, k, int(p[22]), f, q2, q5, v2, v5, time, t2, t5, p[23], int(p[24]))
+    q2, q5, v2, v5, time = plant.rk4(g, k, int(p[22]), f, q2, q5, v2, v5, time, t2, t5, p[23], int(p[24]))
+    counts = p[25]
+    return q2, q5, v2, v5, time, round(q2 * counts) / counts, round(q5 * counts) / counts
 
 
 def _model_digest() -> str:
@@ -71,5 +76,5 @@ assert tuple(len(t._fields) for t in (kinematics.Geometry, dynamics.Inertia, pla
 _rk4_packed.__qualname__ = f"_rk4_packed_{_model_digest()}"
 # Compiled (or loaded from the cache) now, at import, not in the first step of a run.
 rk4_packed = numba.njit(
-    "UniTuple(float64, 5)(float64[::1], float64, float64, float64, float64, float64, float64, float64)",
+    "UniTuple(float64, 7)(float64[::1], float64, float64, float64, float64, float64, float64, float64)",
     cache=True)(_rk4_packed)

@@ -119,20 +119,27 @@ class Plant:
         if self.compiled:
             from . import compiled as fast
             self._fast = fast.rk4_packed
-            self._packed = fast.pack(self.robot, self.forces, dt / self.substeps, self.substeps)
+            self._packed = fast.pack(self.robot, self.forces, dt / self.substeps, self.substeps, self.counts_per_rad)
 
     def step(self, t2_nm: float, t5_nm: float) -> None:
+        self.step_and_read(t2_nm, t5_nm)
+
+    def step_and_read(self, t2_nm: float, t5_nm: float):
+        """`step`, then `encoder_angles()`: the compiled plant does both in one call (the offline
+        loop's, a call and a quarter microsecond less per cycle)."""
         limit = self.torque_limit_nm
         t2 = limit if t2_nm > limit else -limit if t2_nm < -limit else t2_nm
         t5 = limit if t5_nm > limit else -limit if t5_nm < -limit else t5_nm
         self.tau2, self.tau5 = t2, t5
         if self.compiled:
-            state = self._fast(self._packed, self.th2, self.th5, self.w2, self.w5, self.time, t2, t5)
-        else:
-            r = self.robot
-            state = rk4(r.geometry, r.inertia, r.assembly, self.forces, self.th2, self.th5, self.w2, self.w5,
-                        self.time, t2, t5, self.dt / self.substeps, self.substeps)
-        self.th2, self.th5, self.w2, self.w5, self.time = state
+            self.th2, self.th5, self.w2, self.w5, self.time, enc2, enc5 = self._fast(
+                self._packed, self.th2, self.th5, self.w2, self.w5, self.time, t2, t5)
+            return enc2, enc5
+        r = self.robot
+        self.th2, self.th5, self.w2, self.w5, self.time = rk4(
+            r.geometry, r.inertia, r.assembly, self.forces, self.th2, self.th5, self.w2, self.w5,
+            self.time, t2, t5, self.dt / self.substeps, self.substeps)
+        return self.encoder_angles()
 
     def encoder_angles(self):
         """Motor angles as an encoder of `counts_per_rev` reports them (quantised)."""

@@ -347,7 +347,7 @@ class Daemon:
     def _record(self, th2, th5, tau2, tau5, axis2, axis5, wake_late_ns, wait_ns, compute_ns, flags) -> tuple:
         """The cycle's record, in CYCLE_FIELD_NAMES order (checked at import against _RECORD_ORDER).
 
-        One tuple display: ≈ 4× cheaper than filling a list by field index on this thread."""
+        One tuple display: 1.17 µs against 1.47 µs for filling a list by field index (tight loop)."""
         step, ref, out = self.step, self.step.ref, self.step.out
         if self.phase == Phase.APPROACH or self.phase == Phase.TRACK:
             x, y, x_ref, y_ref = step.x, step.y, ref.x, ref.y

@@ -74,6 +74,20 @@ def test_the_scene_draws_the_logged_linkage_at_the_configured_rate(tmp_path, wri
         json_format.ParseDict(data, SceneUpdate())
 
 
+def test_angles_that_do_not_close_the_linkage_draw_nothing(tmp_path):
+    from fivebar_rt.log.scene import linkage_points
+    assert linkage_points(*LINKAGE, math.nan, 1.0) is None
+    assert linkage_points(*LINKAGE, math.radians(100.0), math.radians(-100.0)) is None   # links cannot meet
+    rows = moving_rows(300)
+    for row in rows[::20]:                                           # every other scene cycle (0, 20, ...)
+        row[INDEX["th2"]] = math.nan
+    with DirectLogWriter(tmp_path / "gaps.mcap", {}, {}, 1000.0, scene_hz=100.0, linkage=LINKAGE) as w:
+        for row in rows:
+            w.write_cycle(row)
+    assert len(scene_messages(tmp_path / "gaps.mcap")) == len(range(10, 300, 20))        # 10, 30, ...
+    assert len(read_log(tmp_path / "gaps.mcap", strict=True)) == 300
+
+
 def test_no_scene_without_a_linkage_or_at_rate_zero(tmp_path):
     for name, options in (("none.mcap", {}), ("zero.mcap", {"scene_hz": 0.0, "linkage": LINKAGE})):
         with DirectLogWriter(tmp_path / name, {}, {}, 1000.0, **options) as w:

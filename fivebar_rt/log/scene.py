@@ -55,7 +55,9 @@ DIGITS = 5   # coordinates to 10 µm: finer than any screen shows, and a third o
 
 def linkage_points(geometry: kinematics.Geometry, assembly: int, th2: float, th5: float):
     """[O2, A, P, B, O5] as (x, y) in m (rounded to DIGITS), or None where the angles do not close
-    the linkage."""
+    the linkage (or are not finite: JSON has no NaN)."""
+    if not (math.isfinite(th2) and math.isfinite(th5)):
+        return None
     try:
         px, py, _, _ = kinematics.forward(geometry, th2, th5, assembly)
     except kinematics.KinematicsError:
@@ -90,4 +92,4 @@ def scene_update(log_time_ns: int, points, x_ref: float, y_ref: float) -> bytes:
                          "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
                          "lines": [], "spheres": [_sphere(round(x_ref, DIGITS), round(y_ref, DIGITS), 0.012,
                                                           _REF_COLOR)]})
-    return json.dumps({"deletions": [], "entities": entities}, separators=(",", ":")).encode()
+    return json.dumps({"deletions": [], "entities": entities}, separators=(",", ":"), allow_nan=False).encode()

@@ -53,11 +53,11 @@ from .record import (
     CYCLE_SIZE,
     CYCLE_STRUCT,
     CYCLE_TOPIC,
+    CYCLE_INDEX,
+    CYCLE_OFFSETS,
     EVENT_SCHEMA,
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
-    CYCLE_INDEX,
-    CYCLE_OFFSETS,
     FORMAT,
     encode_event,
 )

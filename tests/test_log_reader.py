@@ -192,3 +192,47 @@ def test_logger_written_file_also_salvages_when_cut(tmp_path):
     log = read_log(path)
     assert 0 < len(log) < 3000
     assert np.array_equal(log["cycle"], np.arange(len(log)))
+
+
+def test_a_chunk_damaged_inside_is_discarded_whole_and_its_neighbours_kept(tmp_path):
+    """Valid CRC, broken record framing in the middle: none of that chunk's cycles or events survive."""
+    import struct
+    import zlib
+    path = tmp_path / "inner.mcap"
+    with DirectLogWriter(path, {}, {}, 1000.0, chunk_kib=16, compression="none") as w:
+        for row in _rows(600):
+            w.write_cycle(row)
+            if row[0] % 50 == 0:
+                w.event(row[0], row[1], "info", f"at {row[0]}")
+    data = bytearray(path.read_bytes())
+    pos, chunks = 8, []
+    while pos < len(data) - 8:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 6:
+            chunks.append(pos)
+        pos += 9 + length
+    # the first chunk with an event inside: break the record after that event, so cycles and the
+    # event before the break have been parsed when the damage is found
+    for victim in chunks[1:]:
+        start, end, usize, crc = struct.unpack_from("<QQQI", data, victim + 9)
+        (clen,) = struct.unpack_from("<I", data, victim + 9 + 28)
+        records = victim + 9 + 32 + clen + 8
+        q, lengths = records, []
+        while q < records + usize:
+            lengths.append((q, struct.unpack_from("<Q", data, q + 1)[0]))
+            q += 9 + lengths[-1][1]
+        sizes = [n for _, n in lengths]
+        odd = [i for i, n in enumerate(sizes) if n != max(set(sizes), key=sizes.count)]
+        if odd and 0 < odd[0] < len(lengths) - 2:
+            break
+    struct.pack_into("<Q", data, lengths[odd[0] + 1][0] + 1, 10**9)   # now runs past the chunk's end
+    struct.pack_into("<I", data, victim + 9 + 24, zlib.crc32(bytes(data[records:records + usize])))
+    path.write_bytes(bytes(data))
+    log = read_log(path)
+    kept = set(log["cycle"].tolist())
+    assert log.salvage.bad_chunks == 1 and "damaged chunk" in log.salvage.text
+    lost = set(range(600)) - kept
+    assert lost and max(lost) - min(lost) + 1 == len(lost)        # one contiguous run: the victim chunk
+    assert min(lost) > 0 and max(lost) < 599
+    assert all(not (min(lost) <= e.cycle <= max(lost)) for e in log.events)
+    assert [e.cycle for e in log.events] == [c for c in range(0, 600, 50) if c in kept]

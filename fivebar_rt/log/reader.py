@@ -365,7 +365,14 @@ class LogReader:
         if crc and zlib.crc32(data) != crc:
             raise _Bad("CRC mismatch")
         self._rep.chunks += 1
-        self._records(data)
+        self._flush_pending()                  # what came before this chunk stays whatever happens to it
+        events = len(self._events)
+        try:
+            self._records(data)
+        except (_Bad, struct.error, UnicodeDecodeError, ValueError):   # a damaged chunk is discarded whole
+            self._pending = []
+            del self._events[events:]
+            raise
 
     def _records(self, data: bytes) -> None:
         """Every record of a decompressed chunk, in order. Runs of cycle messages (all the same size)

@@ -210,7 +210,8 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "linear in m, so once m is learned it is fed forward with no lag. Worst payload RMS 1.15 → 0.27 mm. "
         "The regressor is on the reference pose and motion (desired compensation, tabulated with the path: "
         "≈ 1.6 µs less per cycle than with the Jacobian at the measured pose, which learned a better mass on "
-        "the 13 cm approach: the lemniscate at 2× with payload now takes 0.57 s instead of 0.44 s; docs/model.md).",
+        "the 13 cm approach: with the gains of 1d1133d the lemniscate at 2× with payload took 0.57 s instead of "
+        "0.44 s; docs/model.md).",
         "- 13 cm off, the line (0.60 s): the disturbance observer slowed the approach (0.555 s without it), and "
         "with s = ė + λe the −Mλė term of T̂ brakes the robot to k/(Mλ) rad/s far from the path. Fix: the "
         "approach surface s = ė + v·tanh(λe/v) (`approach_speed_radps`; the paper's surface near the path), and "
@@ -226,8 +227,11 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "(λ = 30, k = 3.8, Φ = 1.9: all 216 pass) its torque TV is lower than FSMC's. At equal accuracy the fuzzy "
         "term is the noisier one: its small-signal slope is 1.44·k_f/S = 2.2 N·m per rad/s (SMC: k/Φ = 2.0), and "
         "its ṡ input adds the noise of a differenced s (a 10 Hz filter instead of 25 Hz took FSMC's median TV from "
-        "8.4 to 7.9 N·m/s). Larger S lowers it (S = 3.5: 6.7 N·m/s, below SMC) but then 9 cases (lemniscate at 2× with "
-        "payload, 13 cm off) take 0.6–0.78 s to come within 1 mm: with the paper's rule table no single S meets both.",
+        "8.4 to 7.9 N·m/s). With Ṡ = 1000 rad/s², that filter and the approach at 2 rad/s, larger S lowered it "
+        "(S = 3.5: 6.7 N·m/s, below SMC) but then 9 cases (lemniscate at 2× with payload, 13 cm off) took 0.6–0.78 s "
+        "to come within 1 mm. The gain set above (5cd4f2e) meets both: S = 3.0 (slope 1.5·k_f/S = 1.9 N·m per rad/s, "
+        "below SMC's 2.0), Ṡ = 3000 rad/s², a 3 Hz ṡ filter, the approach at 3 rad/s and the payload estimate "
+        "bounded at 1 kg (it overshot at the end of an approach).",
         "- Ṡ ≤ 200 rad/s² amplifies the noise of ṡ into torque (median TV ×1.8, and limit cycles at 5 ms), so Ṡ "
         "stays large and the fuzzy term acts mostly through s.",
         "",

@@ -191,6 +191,25 @@ def test_joint_references_have_consistent_analytic_derivatives(kind):
         assert q[0, 2] == 0.0 and q[0, 3] == 0.0  # the ramp starts from rest
 
 
+@pytest.mark.parametrize("kind", ["circle", "lemniscate", "point-to-point"])
+def test_reference_payload_regressor_is_the_torque_a_point_mass_at_the_end_effector_needs(kind):
+    """m·(payload2, payload5) is what a model with an m kg end-effector payload adds on the reference motion."""
+    import dataclasses
+    heavy = FiveBar(dataclasses.replace(ROBOT.params, payload_kg=0.5))
+    traj = JointTrajectory(ROBOT, Path(PathConfig(kind=kind, ramp_s=0.3 if kind != "point-to-point" else 0.0,
+                                                  period_s=1.2)))
+    ref = JointReference()
+    for t in (0.05, 0.2, 0.45, 0.9):
+        traj.reference(t, ref)
+        torques = []
+        for robot in (heavy, ROBOT):
+            m11, m12, m22, h2, h5 = robot.mass_and_bias(ref.th2, ref.th5, ref.w2, ref.w5)
+            torques.append((m11 * ref.a2 + m12 * ref.a5 + h2, m12 * ref.a2 + m22 * ref.a5 + h5))
+        added = (torques[0][0] - torques[1][0], torques[0][1] - torques[1][1])
+        assert added == pytest.approx((0.5 * ref.payload2, 0.5 * ref.payload5), rel=1e-9, abs=1e-12)
+        assert max(map(abs, added)) > 1e-3      # the path really accelerates here
+
+
 def test_min_jerk_ends_at_rest_on_target():
     path = Path(PathConfig(kind="point-to-point", start_m=(0.1, 0.35), end_m=(0.2, 0.4), period_s=0.8))
     x, y, vx, vy, ax, ay = path.sample(0.8)

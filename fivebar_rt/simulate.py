@@ -142,6 +142,8 @@ def write_log(run: SimulationRun, robot_config: RobotConfig, controllers: Contro
     metadata = {"version": __version__, "host": socket.gethostname(),
                 "start_time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "rate_hz": f"{1.0 / dt:g}",
                 "controller": run.controller, "scenario": run.scenario.name, "source": "fivebar-rt simulate"}
+    robot = FiveBar(robot_config.robot)
+    writer_options.setdefault("linkage", (robot.geometry, robot.assembly))   # /fivebar/scene, as the daemon's
     writer = DirectLogWriter(path, log_config(run, robot_config, controllers), metadata, 1.0 / dt,
                              overwrite=overwrite, **writer_options)
     with writer:

@@ -90,6 +90,10 @@ def test_simulate_log_holds_every_cycle_in_the_daemon_layout(sim):
     assert np.all(log["statusword2"] == 0)
     assert log.config["kind"] == "simulate" and log.config["controller"] == "fsmc"
     assert log.config["scenario"]["name"] == "fig5-circle"
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        scenes = sum(c.topic == "/fivebar/scene" for _, c, _ in make_reader(f).iter_messages())
+    assert scenes == len(range(0, n, round(1.0 / (20.0 * run.scenario.dt_s))))   # the linkage at 20 Hz
 
 
 def test_simulate_summary_equals_the_run(sim):

@@ -233,7 +233,9 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "below SMC's 2.0), Ṡ = 3000 rad/s², a 3 Hz ṡ filter, the approach at 3 rad/s and the payload estimate "
         "bounded at 1 kg (it overshot at the end of an approach).",
         "- Ṡ ≤ 200 rad/s² amplifies the noise of ṡ into torque (median TV ×1.8, and limit cycles at 5 ms), so Ṡ "
-        "stays large and the fuzzy term acts mostly through s.",
+        "stays large and the fuzzy term acts mostly through s: with the gains above |ṡ/Ṡ| stays under 1 % "
+        "of its range (≤ 0.009 on the approach, ≈ 1.5e-5 RMS once converged), so in effect the rule "
+        "table's ṡ = 0 row, a shaped function of s alone.",
         "",
     ]
     for c in controllers:

@@ -631,6 +631,8 @@ def bench_daemon(args) -> dict:
 
     config = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
     config = config.replace(safety=dataclasses.replace(config.safety, overrun_streak=10**9))
+    if args.cpu is not None:    # away from another real-time process (the loop's CPU in the config is 1)
+        config = config.replace(loop=dataclasses.replace(config.loop, cpus=(args.cpu,)))
     applied = apply_realtime(config.loop.rt_priority, config.loop.cpus, config.loop.lock_memory) or ["all applied"]
     robot = FiveBar(config.robot.robot)
     directory = Path(args.out or tempfile.mkdtemp(prefix="bench_log_daemon_"))
@@ -688,6 +690,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin loop and logger to CPUs")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--rounds", type=int, default=5, help="daemon: pairs of rounds, logging off then on")
+    p.add_argument("--cpu", type=int, help="daemon: pin the loop to this CPU instead of the config's")
     p.add_argument("--out", help="directory for the files (default: a temporary one)")
     p.add_argument("--keep", action="store_true", help="keep the rt/fast files")
     p.add_argument("--json", help="also write the results to this file")

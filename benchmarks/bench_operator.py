@@ -29,6 +29,7 @@ import dataclasses
 import json
 import os
 import platform
+import socket
 import subprocess
 import sys
 import tempfile
@@ -47,6 +48,67 @@ from fivebar_rt.daemon_config import load_daemon_config  # noqa: E402
 from fivebar_rt.fieldbus import Master  # noqa: E402
 from fivebar_rt.loop import Daemon, simulated_drives  # noqa: E402
 from fivebar_rt.ops.server import ControlServer  # noqa: E402
+
+
+def flood(path: str, connections: int, seconds: float, trickle_s: float = 0.3) -> None:
+    """Client process: hold `connections` connections open to the socket, each sending one byte of a request line
+    that never ends every trickle_s, reconnecting at once whenever the server drops one (the attack of issue 9 §2).
+    One JSON line on stdout when all are connected for the first time ({"holding": n}), one at the end (counts).
+    Ends after `seconds`, on SIGTERM, or when stdin closes."""
+    import selectors
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    partial = b'{"cmd": "status", "by": "' + b"x" * 400       # never a newline; shorter than a request may be
+    sel = selectors.DefaultSelector()
+    sel.register(sys.stdin, selectors.EVENT_READ, None)
+    socks: dict[socket.socket, list] = {}                       # sock -> [bytes sent, next trickle time]
+    made = drops = refused = 0
+    announced = False
+    end = time.monotonic() + seconds
+
+    def connect() -> bool:
+        nonlocal made, refused
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.setblocking(False)
+        try:
+            sock.connect(path)
+        except OSError:                                          # EAGAIN: backlog full; try again next round
+            sock.close()
+            refused += 1
+            return False
+        made += 1
+        socks[sock] = [0, time.monotonic() + trickle_s]
+        sel.register(sock, selectors.EVENT_READ, sock)
+        return True
+
+    try:
+        while time.monotonic() < end:
+            for _ in range(connections - len(socks)):
+                if not connect():
+                    break
+            if not announced and len(socks) == connections:
+                print(json.dumps({"holding": connections}), flush=True)
+                announced = True
+            now = time.monotonic()
+            for sock, state in socks.items():
+                if now >= state[1]:
+                    try:
+                        sock.send(partial[state[0] % len(partial):][:1])
+                    except OSError:
+                        pass                                     # dropped: its EOF shows up below
+                    state[0] += 1
+                    state[1] = now + trickle_s
+            for key, _ in sel.select(0.01):
+                if key.data is None:                             # stdin: closed or anything typed ends it
+                    return
+                sock = key.data
+                sel.unregister(sock)
+                del socks[sock]
+                sock.close()
+                drops += 1                                       # the server answered (busy / evicted) or closed
+    finally:
+        print(json.dumps({"connections_made": made, "dropped_by_server": drops, "backlog_full": refused}), flush=True)
 
 
 def hammer(path: str, start_ns: int, end_ns: int) -> None:
@@ -118,9 +180,13 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each window (s)")
     parser.add_argument("--clients", type=int, default=1, help="client processes in the hammer window")
     parser.add_argument("--hammer", nargs=3, metavar=("PATH", "START_NS", "END_NS"), help=argparse.SUPPRESS)
+    parser.add_argument("--flood-client", nargs=3, metavar=("PATH", "CONNECTIONS", "SECONDS"),
+                        help="run only the flooding client (the tests use it)")
     args = parser.parse_args(argv)
     if args.hammer:
         return hammer(args.hammer[0], int(args.hammer[1]), int(args.hammer[2]))
+    if args.flood_client:
+        return flood(args.flood_client[0], int(args.flood_client[1]), float(args.flood_client[2]))
 
     config = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
     config = config.replace(safety=dataclasses.replace(config.safety, overrun_streak=10**9))   # count, don't stop

@@ -286,7 +286,10 @@ def _socket_path(args) -> str:
 
 
 def _operator(fn):
-    """Run a client command; a daemon that cannot be reached is one line and exit 1."""
+    """Run a client command; a daemon that cannot be reached is one line and exit 1.
+
+    A reader that went away (`status --json --follow | head -1`) ends the command quietly with exit 0:
+    what was asked has been done (a stop is sent before anything is printed)."""
     def command(args) -> int:
         from .ops.client import OperatorError
         try:
@@ -294,6 +297,13 @@ def _operator(fn):
         except OperatorError as exc:
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
             return 1
+        except BrokenPipeError:
+            import os
+            # Python flushes stdout again at exit: point it at /dev/null so that flush cannot complain.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+            return 0
     return command
 
 

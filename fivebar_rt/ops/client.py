@@ -1,18 +1,36 @@
 """The client side of the operator socket: `fivebar-rt status|stop|estop`.
 
 Every call is bounded: connect, send and read share one deadline
-(`timeout_s`), and a reply is read up to MAX_REPLY_BYTES.
+(`timeout_s`), and a reply is read up to MAX_REPLY_BYTES. A request the
+daemon did not act on (a full listen backlog, a "retry" reply when it is
+flooded with connections) is sent again until the deadline.
+
+Whom it believes (a stop that reaches a fake server is a stop that did not
+happen): the socket's folder must be a folder owned by root, by the user
+running the client, or by the service account SERVICE_USER, and writable by
+its owner only (anyone else could have put a socket there); the socket file
+belongs to that owner or root; the process answering (SO_PEERCRED) runs as
+that owner or as root, and a reply naming a pid must name the peer's own.
+Anything else is refused with one line, and the client never looks further
+(a daemon it may not reach is not a reason to ask another socket).
 """
 from __future__ import annotations
 
+import errno
+import grp
 import json
 import os
+import pwd
 import socket
+import stat
+import struct
 import sys
 import time
 from typing import Callable, Sequence
 
-from .protocol import MAX_REPLY_BYTES, encode_request, fallback_socket_path
+from .protocol import MAX_REPLY_BYTES, SERVICE_USER, encode_request, fallback_socket_path
+
+_PEERCRED = struct.Struct("3i")
 
 
 class OperatorError(Exception):
@@ -31,19 +49,110 @@ def socket_candidates(configured: str | None, override: str | None) -> list[str]
 
 
 def find_socket(candidates: Sequence[str]) -> str:
+    """The first candidate that exists; a permission error or an untrusted socket ends the search (one line)."""
     for path in candidates:
-        if os.path.exists(path):
-            return path
+        try:
+            os.lstat(path)
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        except PermissionError:
+            raise OperatorError(_permission_text(path)) from None
+        except OSError as exc:
+            raise OperatorError(f"{path}: {exc.strerror}") from None
+        socket_owner(path)
+        return path
     shown = " or ".join(candidates) if candidates else "(none configured)"
     raise OperatorError(f"no daemon: no control socket at {shown} (is `fivebar-rt run` running with this --config?)")
 
 
+def _name(uid: int) -> str:
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:
+        return str(uid)
+
+
+def _trusted_uids() -> set[int]:
+    uids = {0, os.geteuid()}
+    try:
+        uids.add(pwd.getpwnam(SERVICE_USER).pw_uid)
+    except KeyError:
+        pass
+    return uids
+
+
+def _permission_text(path: str) -> str:
+    """Which group the operator lacks: the one of the folder it cannot enter, else of the socket itself."""
+    folder = os.path.dirname(os.path.abspath(path))
+    gid = None
+    for where, need in ((folder, os.X_OK), (path, os.W_OK)):
+        try:
+            st = os.stat(where)
+        except OSError:
+            continue
+        if not os.access(where, need):
+            gid = st.st_gid
+            break
+    try:
+        group = grp.getgrgid(gid).gr_name if gid is not None else SERVICE_USER
+    except KeyError:
+        group = f"gid {gid}"
+    user = _name(os.geteuid())
+    return (f"permission denied on {path}: {user} is not in group {group}, which the daemon's socket is for; "
+            f"ask an administrator for `sudo usermod -aG {group} {user}`, then log in again (docs/operator.md §4)")
+
+
+def socket_owner(path: str) -> int:
+    """The uid the daemon behind `path` must run as (its folder's owner); OperatorError if the place is not safe."""
+    folder = os.path.dirname(os.path.realpath(path))
+    try:
+        st = os.lstat(folder)
+        sock_st = os.lstat(path)
+    except PermissionError:
+        raise OperatorError(_permission_text(path)) from None
+    except FileNotFoundError:
+        raise OperatorError(f"no daemon: {path} does not exist") from None
+    except OSError as exc:
+        raise OperatorError(f"{path}: {exc.strerror}") from None
+    refusing = f"refusing {path}:"
+    if st.st_uid not in _trusted_uids():
+        raise OperatorError(f"{refusing} its folder {folder} belongs to {_name(st.st_uid)} (uid {st.st_uid}), not to "
+                            f"root, {_name(os.geteuid())} or {SERVICE_USER}: not the daemon's socket; remove it")
+    if st.st_mode & 0o022:
+        raise OperatorError(f"{refusing} its folder {folder} is writable by others (mode "
+                            f"{stat.S_IMODE(st.st_mode):04o}): anyone could have put a socket there")
+    if not stat.S_ISSOCK(sock_st.st_mode):
+        raise OperatorError(f"{refusing} not a socket")
+    if sock_st.st_uid not in (st.st_uid, 0):
+        raise OperatorError(f"{refusing} the socket belongs to {_name(sock_st.st_uid)} (uid {sock_st.st_uid}), its "
+                            f"folder to {_name(st.st_uid)}: not the daemon's socket")
+    return st.st_uid
+
+
 def request(path: str, cmd: str, timeout_s: float = 1.0, **fields) -> dict:
-    """Send one request, return the daemon's reply (a dict with "ok"); OperatorError when unreachable."""
+    """Send one request, return the daemon's reply (a dict with "ok"); OperatorError when unreachable or untrusted.
+
+    Sent again, until timeout_s, while the daemon says it did not act ("retry") or its backlog is full.
+    """
     deadline = time.monotonic() + timeout_s
+    owner = socket_owner(path)
+    while True:
+        reply = _exchange(path, cmd, timeout_s, deadline, owner, fields)
+        if reply is not None and not reply.get("retry"):
+            return reply
+        if time.monotonic() + 0.002 >= deadline:
+            if reply is not None:
+                return reply
+            raise OperatorError(f"the daemon on {path} did not accept a connection within {timeout_s:g} s "
+                                "(its listen backlog stayed full)")
+        time.sleep(0.001)
+
+
+def _exchange(path: str, cmd: str, timeout_s: float, deadline: float, owner: int, fields: dict) -> dict | None:
+    """One connection: the reply, or None when the connection was not accepted (backlog full)."""
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
     try:
-        sock.settimeout(timeout_s)
+        sock.settimeout(max(0.001, deadline - time.monotonic()))
         try:
             sock.connect(path)
         except FileNotFoundError:
@@ -51,8 +160,13 @@ def request(path: str, cmd: str, timeout_s: float = 1.0, **fields) -> dict:
         except ConnectionRefusedError:
             raise OperatorError(f"no daemon answers on {path} (a stale socket: the daemon has ended)") from None
         except PermissionError:
-            raise OperatorError(f"permission denied on {path}: operators must be in the daemon's group "
-                                "(fivebar; see docs/operator.md)") from None
+            raise OperatorError(_permission_text(path)) from None
+        except BlockingIOError:                       # EAGAIN: the listen backlog is full; nothing was sent
+            return None
+        pid, uid, _ = _PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size))
+        if uid not in (owner, 0):
+            raise OperatorError(f"refusing {path}: it is served by {_name(uid)} (uid {uid}, pid {pid}), not by the "
+                                f"owner of its folder ({_name(owner)}): not the daemon")
         sock.sendall(encode_request(cmd, **fields))
         data = b""
         while not data.endswith(b"\n") and len(data) < MAX_REPLY_BYTES:
@@ -67,6 +181,8 @@ def request(path: str, cmd: str, timeout_s: float = 1.0, **fields) -> dict:
     except socket.timeout:
         raise OperatorError(f"the daemon on {path} did not answer within {timeout_s:g} s") from None
     except OSError as exc:
+        if exc.errno == errno.EAGAIN:
+            return None
         raise OperatorError(f"{path}: {exc.strerror or exc}") from None
     finally:
         sock.close()
@@ -78,6 +194,9 @@ def request(path: str, cmd: str, timeout_s: float = 1.0, **fields) -> dict:
         raise OperatorError(f"the daemon on {path} sent a reply that is not JSON") from None
     if not isinstance(reply, dict) or "ok" not in reply:
         raise OperatorError(f"the daemon on {path} sent an unexpected reply")
+    if pid and "pid" in reply and reply["pid"] != pid:          # pid 0: the peer is outside our pid namespace
+        raise OperatorError(f"refusing {path}: its reply claims pid {reply['pid']!r} but pid {pid} sent it: not the "
+                            "daemon")
     return reply
 
 
@@ -224,4 +343,4 @@ def follow(path: str, *, interval_s: float = 0.25, count: int | None = None, as_
 
 
 __all__ = ["OperatorError", "find_socket", "follow", "format_follow", "format_status", "request",
-           "socket_candidates", "wait_for_exit"]
+           "socket_candidates", "socket_owner", "wait_for_exit"]

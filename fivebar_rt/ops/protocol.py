@@ -23,6 +23,7 @@ COMMANDS = ("status", "stop", "estop")
 PRIORITY_COMMANDS = frozenset({"stop", "estop"})   # never wait behind status requests
 DEFAULT_SOCKET = "/run/fivebar_rt/control.sock"
 SOCKET_MODE = 0o660
+SERVICE_USER = "fivebar"           # the account of the systemd unit (systemd/fivebar-rt.sysusers)
 
 
 class RequestError(ValueError):
@@ -92,5 +93,5 @@ def fallback_socket_path() -> str:
     return os.path.join(base, "control.sock")
 
 
-__all__ = ["COMMANDS", "DEFAULT_SOCKET", "MAX_REQUEST_BYTES", "RequestError", "encode_reply", "encode_request",
+__all__ = ["COMMANDS", "DEFAULT_SOCKET", "SERVICE_USER", "MAX_REQUEST_BYTES", "RequestError", "encode_reply", "encode_request",
            "fallback_socket_path", "parse_request"]

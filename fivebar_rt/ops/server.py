@@ -9,7 +9,8 @@ its cost per cycle has a fixed bound:
 
 - one `poll(0)` on the listening socket and the open connections (≈ 1–2 µs,
   the whole cost of an idle cycle; docs/operator.md has the figure);
-- at most one `accept` and one bounded `recv` per ready connection (at most
+- at most `accepts_per_poll` `accept`s, each followed at once by one
+  non-blocking `recv`, and one bounded `recv` per ready connection (at most
   `max_clients` of them), every socket non-blocking;
 - at most one expensive request (`status`, ≈ 100–200 µs on the loop's
   thread, p99 ≈ 400 µs on the development VM) per call, none sooner than
@@ -19,10 +20,28 @@ its cost per cycle has a fixed bound:
   `max_defer_s`; `stop` and `estop` are cheap and are handled at once,
   never queued behind status requests.
 
+Why stop and estop get through a flood of connections: a client sends its
+line right after `connect` returns (the connection is then in the listen
+backlog, its bytes in its receive queue), so a request read on accept needs
+no slot and a stop is acted upon in the same call. The backlog is large
+(LISTEN_BACKLOG: more connections than a flood holds fit in it, so a new
+client's connect does not wait) and drained `accepts_per_poll` per call, so
+a stop behind N other connections is reached within N / accepts_per_poll
+calls. A connection whose line is not complete takes a slot; with all
+`max_clients` slots taken, the oldest that has not sent a complete line is
+closed (with an error reply that says so) to make room: a flood churns
+among its own connections and never holds the socket. (One socket, not a
+second "priority" one: a flood could hold that one just as well.)
+
 A connection that has not sent a complete line within `request_timeout_s`
 is answered with an error and closed; so is one whose line is longer than
 MAX_REQUEST_BYTES. Nothing a client sends can raise out of `poll`; a handler
 that raises gets the client an error reply and is counted.
+
+The socket's folder: created if missing (0750, or 0700 for the per-user
+fallback, whose group is nobody else's business); one that exists must be
+a real folder owned by this user or root and writable by nobody else, else
+the daemon refuses it: a client trusts only such a folder (ops/client.py).
 
 During the blocking set-up (boot, SDO configuration), before the loop runs,
 `start_thread()` serves from a thread (no deadline to protect yet), exactly
@@ -33,6 +52,7 @@ from __future__ import annotations
 import collections
 import errno
 import os
+import resource
 import select
 import socket
 import stat
@@ -42,12 +62,14 @@ import time
 from typing import Callable, NamedTuple
 
 from .protocol import (MAX_REQUEST_BYTES, PRIORITY_COMMANDS, SOCKET_MODE, RequestError, encode_reply,
-                       parse_request)
+                       fallback_socket_path, parse_request)
 
 _monotonic_ns = time.monotonic_ns
 _PEERCRED = struct.Struct("3i")
-_READABLE = select.POLLIN | select.POLLPRI | select.POLLHUP | select.POLLERR
+_READABLE = select.EPOLLIN | select.EPOLLPRI | select.EPOLLHUP | select.EPOLLERR
+_SPARE_FDS = 256           # file descriptors left to the rest of the daemon (bus, log, pipes) under RLIMIT_NOFILE
 _UNIX_PATH_MAX = 107
+LISTEN_BACKLOG = 1024      # capped by net.core.somaxconn (4096 on current kernels)
 
 
 class OperatorSocketError(Exception):
@@ -67,28 +89,45 @@ Handler = Callable[[str, dict, Peer], dict]
 
 
 class _Client:
-    __slots__ = ("sock", "fd", "buf", "since_ns", "peer")
+    __slots__ = ("sock", "fd", "buf", "since_ns", "peer", "queued")
 
     def __init__(self, sock: socket.socket, peer: Peer, now_ns: int):
         self.sock, self.fd, self.buf, self.since_ns, self.peer = sock, sock.fileno(), b"", now_ns, peer
+        self.queued = False        # its request is complete and waits in _pending
 
 
 class ControlServer:
-    def __init__(self, path: str, *, mode: int = SOCKET_MODE, max_clients: int = 8, request_timeout_s: float = 1.0,
+    def __init__(self, path: str, *, mode: int = SOCKET_MODE, max_clients: int = 512, request_timeout_s: float = 1.0,
                  min_interval_s: float = 0.002, answer_budget_s: float = 0.0005, max_defer_s: float = 0.05,
-                 backlog: int = 16):
+                 backlog: int = LISTEN_BACKLOG, accepts_per_poll: int = 16, accept_budget_s: float = 0.0002,
+                 dir_mode: int | None = None):
         self.path = str(path)
         self.mode = mode
+        soft_nofile = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        if soft_nofile != resource.RLIM_INFINITY:   # an accept that fails for want of a descriptor drains nothing
+            max_clients = max(1, min(max_clients, soft_nofile - _SPARE_FDS))
         self.max_clients = max_clients
+        self.accepts_per_poll = accepts_per_poll
+        self.accept_budget_ns = int(accept_budget_s * 1e9)
         self.request_timeout_ns = int(request_timeout_s * 1e9)
+        # Encoded once: under a flood these are sent thousands of times a second.
+        self._timed_out = encode_reply({"ok": False, "error": f"no complete request line within "
+                                                              f"{request_timeout_s:g} s"})
+        self._evict = encode_reply({"ok": False, "retry": True, "error": "closed to make room: no complete request "
+                                    f"line while {self.max_clients} connections were open; send the line at once"})
+        self._busy = encode_reply({"ok": False, "retry": True, "error": f"busy: {self.max_clients} requests "
+                                                                        "queued, try again"})
         self.min_interval_ns = int(min_interval_s * 1e9)
         self.answer_budget_ns = int(answer_budget_s * 1e9)
         self.max_defer_ns = int(max_defer_s * 1e9)
-        self._listener, self._inode = _bind(self.path, mode, backlog)
+        if dir_mode is None:       # the per-user fallback is private; the configured folder is the operators' group's
+            dir_mode = 0o700 if os.path.abspath(self.path) == os.path.abspath(fallback_socket_path()) else 0o750
+        self._listener, self._inode = _bind(self.path, mode, backlog, dir_mode)
         self._lfd = self._listener.fileno()
-        self._poller = select.poll()
-        self._poller.register(self._lfd, select.POLLIN)
+        self._poller = select.epoll()          # not poll(): its cost grows with every idle connection held open
+        self._poller.register(self._lfd, select.EPOLLIN)
         self._clients: dict[int, _Client] = {}
+        self._drain = bytearray(65536)
         self._pending: collections.deque[tuple[_Client, str, dict, int]] = collections.deque()
         self._next_ok_ns = 0
         self._sweep_due_ns = 0
@@ -100,6 +139,7 @@ class ControlServer:
         self.handler_errors = 0    # the handler raised (a bug: the reply says so)
         self.last_error = ""
         self.busiest_ns = 0        # the longest poll() that had work, ns
+        self.evicted = 0           # connections closed to make room for a newer one (a flood's churn)
 
     # --- serving ---------------------------------------------------------------------------
     def poll(self, handler: Handler, timeout_ms: int = 0, slack_until_ns: int | None = None) -> int:
@@ -110,7 +150,7 @@ class ControlServer:
         """
         if self._pending and timeout_ms:               # a queued request is due before any new event
             timeout_ms = max(0, min(timeout_ms, (self._next_ok_ns - _monotonic_ns()) // 1_000_000 + 1))
-        events = self._poller.poll(timeout_ms)
+        events = self._poller.poll(timeout_ms / 1000)
         if not events and not self._pending:
             if self._clients and _monotonic_ns() >= self._sweep_due_ns:
                 self._sweep(_monotonic_ns())
@@ -119,7 +159,7 @@ class ControlServer:
         answered = 0
         for fd, _ in events:
             if fd == self._lfd:
-                self._accept(start)
+                answered += self._accept(start, handler)
             else:
                 client = self._clients.get(fd)
                 if client is not None:
@@ -138,53 +178,76 @@ class ControlServer:
             self.busiest_ns = end - start
         return answered
 
-    def _accept(self, now_ns: int) -> None:
-        try:
-            sock, _ = self._listener.accept()
-        except OSError:            # EAGAIN (another poller took it), EMFILE, ECONNABORTED ...
-            return
-        sock.setblocking(False)
-        try:
-            peer = Peer(*_PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)))
-        except OSError:
-            peer = Peer(0, -1, -1)
-        client = _Client(sock, peer, now_ns)
+    def _accept(self, now_ns: int, handler: Handler) -> int:
+        """Up to accepts_per_poll new connections (fewer once accept_budget_s is spent), each read at once: a
+        complete request needs no slot."""
+        answered = 0
+        budget_end = now_ns + self.accept_budget_ns
+        for i in range(self.accepts_per_poll):
+            if i and _monotonic_ns() > budget_end:
+                break
+            try:
+                sock, _ = self._listener.accept()
+            except OSError:        # EAGAIN (drained, or another poller took it), EMFILE, ECONNABORTED ...
+                break
+            sock.setblocking(False)
+            try:
+                peer = Peer(*_PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                              _PEERCRED.size)))
+            except OSError:
+                peer = Peer(0, -1, -1)
+            answered += self._read(_Client(sock, peer, now_ns), handler)
+        return answered
+
+    def _enroll(self, client: _Client) -> bool:
+        """Give the client a slot (it must wait: incomplete line, or a queued status); False if refused."""
         if len(self._clients) >= self.max_clients:
-            self._reply(client, {"ok": False, "error": f"busy: {self.max_clients} connections open, try again"},
-                        error=True)
-            return
+            oldest = next((c for c in self._clients.values() if not c.queued), None)   # dicts keep insertion order
+            if oldest is None:
+                self._reply(client, self._busy, error=True)
+                return False
+            self.evicted += 1
+            self._reply(oldest, self._evict, error=True)
         self._clients[client.fd] = client
-        self._poller.register(client.fd, _READABLE)
+        return True
 
     def _read(self, client: _Client, handler: Handler) -> int:
+        fresh = client.fd not in self._clients
         try:
             data = client.sock.recv(MAX_REQUEST_BYTES + 1 - len(client.buf))
         except BlockingIOError:
-            return 0
+            data = None
         except OSError:
             self._drop(client)
             return 0
-        if not data:                                   # EOF: the request is what came, if anything
+        if data == b"":                                # EOF: the request is what came, if anything
             if not client.buf:
                 self._drop(client)
                 return 0
             line = client.buf
         else:
-            client.buf += data
+            if data:
+                client.buf += data
             end = client.buf.find(b"\n")
             if end < 0:
                 if len(client.buf) > MAX_REQUEST_BYTES:
                     return self._reply(client, {"ok": False, "error": f"request longer than {MAX_REQUEST_BYTES} "
                                                                       "bytes"}, error=True)
+                if fresh and self._enroll(client):
+                    self._poller.register(client.fd, _READABLE)
                 return 0
             line = client.buf[:end]
-        self._poller.unregister(client.fd)             # one request per connection: stop reading
+        if not fresh:
+            self._poller.unregister(client.fd)         # one request per connection: stop reading
         try:
             cmd, request = parse_request(line)
         except RequestError as exc:
             return self._reply(client, {"ok": False, "error": str(exc)}, error=True)
         if cmd in PRIORITY_COMMANDS:
             return self._answer(client, cmd, request, handler)
+        if fresh and not self._enroll(client):
+            return 1
+        client.queued = True
         self._pending.append((client, cmd, request, _monotonic_ns()))
         return 0
 
@@ -196,18 +259,18 @@ class ControlServer:
             return self._reply(client, {"ok": False, "cmd": cmd, "error": f"internal error: {exc!r}"}, error=True)
         return self._reply(client, reply, error=not reply.get("ok", True))
 
-    def _reply(self, client: _Client, reply: dict, *, error: bool) -> int:
+    def _reply(self, client: _Client, reply: dict | bytes, *, error: bool) -> int:
         self.requests += 1
         if error:
             self.errors += 1
-            self.last_error = str(reply.get("error", ""))
+            self.last_error = reply.decode() if isinstance(reply, bytes) else str(reply.get("error", ""))
         try:
-            client.sock.send(encode_reply(reply))     # small: fits a fresh socket's buffer, never blocks
+            client.sock.send(reply if isinstance(reply, bytes) else encode_reply(reply))   # small: never blocks
             if error:
                 # Unread bytes at close make the peer's recv fail (ECONNRESET) before it reads the
                 # reply: drain what an oversized request left, bounded.
                 for _ in range(4):
-                    if not client.sock.recv(65536):
+                    if not client.sock.recv_into(self._drain):
                         break
         except (OSError, ValueError):
             pass
@@ -218,7 +281,7 @@ class ControlServer:
         if self._clients.pop(client.fd, None) is not None:
             try:
                 self._poller.unregister(client.fd)
-            except KeyError:
+            except OSError:                            # already unregistered: its request was complete
                 pass
         try:
             client.sock.close()
@@ -226,13 +289,17 @@ class ControlServer:
             pass
 
     def _sweep(self, now_ns: int) -> None:
-        """Answer and close connections that sent no complete request in time (checked ≈ every 100 ms)."""
-        self._sweep_due_ns = now_ns + 100_000_000
-        queued = {id(p[0]) for p in self._pending}
-        for client in list(self._clients.values()):
-            if id(client) not in queued and now_ns - client.since_ns > self.request_timeout_ns:
-                self._reply(client, {"ok": False, "error": "no complete request line within "
-                                                           f"{self.request_timeout_ns / 1e9:g} s"}, error=True)
+        """Answer and close connections that sent no complete request in time (checked ≈ every 100 ms; at most
+        accepts_per_poll per call, oldest first: the slots are in the order they were given)."""
+        expired = []
+        for client in self._clients.values():
+            if now_ns - client.since_ns <= self.request_timeout_ns or len(expired) >= self.accepts_per_poll:
+                break
+            if not client.queued:
+                expired.append(client)
+        self._sweep_due_ns = now_ns + (0 if len(expired) >= self.accepts_per_poll else 100_000_000)
+        for client in expired:
+            self._reply(client, self._timed_out, error=True)
 
     # --- set-up phase: served from a thread -------------------------------------------------
     def start_thread(self, handler: Handler) -> None:
@@ -263,6 +330,7 @@ class ControlServer:
         if self._listener is not None:
             self._listener.close()
             self._listener = None
+            self._poller.close()
             try:
                 if os.stat(self.path).st_ino == self._inode:
                     os.unlink(self.path)
@@ -276,15 +344,11 @@ class ControlServer:
         self.close()
 
 
-def _bind(path: str, mode: int, backlog: int) -> tuple[socket.socket, int]:
+def _bind(path: str, mode: int, backlog: int, dir_mode: int) -> tuple[socket.socket, int]:
     if len(os.fsencode(path)) > _UNIX_PATH_MAX:
         raise OperatorSocketError(f"control socket {path}: path longer than {_UNIX_PATH_MAX} bytes (a UNIX socket "
                                   "limit); choose a shorter operator.socket or --socket")
-    parent = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(parent, mode=0o750, exist_ok=True)
-    except OSError as exc:
-        raise OperatorSocketError(f"control socket {path}: cannot create {parent} ({exc.strerror})") from None
+    _safe_folder(path, os.path.dirname(os.path.abspath(path)), dir_mode)
     try:
         st = os.lstat(path)
     except FileNotFoundError:
@@ -313,6 +377,39 @@ def _bind(path: str, mode: int, backlog: int) -> tuple[socket.socket, int]:
         sock.close()
         raise OperatorSocketError(f"control socket {path}: {exc.strerror}") from None
     return sock, inode
+
+
+def _safe_folder(path: str, parent: str, dir_mode: int) -> None:
+    """Create the socket's folder (dir_mode), or accept an existing one only if it is a real folder of this user
+    or root that nobody else can write: else another user could replace the socket under the daemon's name."""
+    try:
+        os.mkdir(parent, dir_mode)             # not makedirs: only the last level is ours to create
+        os.chmod(parent, dir_mode)             # the umask may have taken bits the operators' group needs
+        return
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise OperatorSocketError(f"control socket {path}: cannot create {parent} ({exc.strerror})") from None
+    try:
+        st = os.lstat(parent)
+    except OSError as exc:
+        raise OperatorSocketError(f"control socket {path}: {parent}: {exc.strerror}") from None
+    me = os.geteuid()
+    if not stat.S_ISDIR(st.st_mode):
+        raise OperatorSocketError(f"control socket {path}: {parent} is not a folder (a symlink or a file); "
+                                  "remove it")
+    private = dir_mode & 0o077 == 0
+    if st.st_uid != me and (private or st.st_uid != 0):
+        raise OperatorSocketError(f"control socket {path}: {parent} belongs to uid {st.st_uid}, not to this user "
+                                  f"(uid {me}){'' if private else ' or root'}; remove it")
+    if st.st_mode & 0o022 or (private and st.st_mode & 0o077):
+        if st.st_uid != me:
+            raise OperatorSocketError(f"control socket {path}: {parent} is writable by others "
+                                      f"(mode {stat.S_IMODE(st.st_mode):04o}); make it 0750 or remove it")
+        try:
+            os.chmod(parent, dir_mode)         # ours: take the others' access away rather than refuse
+        except OSError as exc:
+            raise OperatorSocketError(f"control socket {path}: cannot chmod {parent} ({exc.strerror})") from None
 
 
 def _check_stale(path: str) -> None:

@@ -21,6 +21,21 @@ Prints, per window, the loop's wake lateness and cycle time; for window 2
 the wake lateness of cycles that follow an answering poll; the cost of the
 socket's poll on the loop's thread; the clients' round-trip times.
 Markdown, for docs/operator.md.
+
+    sudo .venv/bin/python benchmarks/bench_operator.py --flood 300 [--seconds 10]
+
+The same daemon run, instead through three windows: idle; a flood (one
+process holding --flood connections open, each trickling a byte of an
+unfinished request every 0.3 s and reconnecting whenever dropped: issue 9
+§2's attack) with a probe process sending `stop` every 100 ms through the
+real client; and a last `estop` in the flood, which ends the run (exit 14).
+The probes are answered by the benchmark's wrapper around the daemon's
+handler, which records when it was called and does not stop (so one run
+gives many samples); everything up to that call is the daemon's own path.
+The act latency is from the probe's `connect` to the handler's call (one
+CLOCK_MONOTONIC across processes); the torque is zero from the next cycle,
+≤ 1 period later. Also the loop's wake lateness, the poll's cost and the
+connections the flood made, per window.
 """
 from __future__ import annotations
 
@@ -111,6 +126,127 @@ def flood(path: str, connections: int, seconds: float, trickle_s: float = 0.3) -
         print(json.dumps({"connections_made": made, "dropped_by_server": drops, "backlog_full": refused}), flush=True)
 
 
+def probe(path: str, start_ns: int, end_ns: int) -> None:
+    """Client process: `stop` every 100 ms from start_ns, then one `estop` at end_ns; JSON (send/reply times)."""
+    from fivebar_rt.ops.client import OperatorError, request
+
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    while time.monotonic_ns() < start_ns:
+        time.sleep(0.01)
+    sent = []
+    k = 0
+    while time.monotonic_ns() < end_ns:
+        t0 = time.monotonic_ns()
+        try:
+            ok = request(path, "stop", 5.0, by=f"bench-probe-{k}")["ok"]
+        except OperatorError as exc:
+            ok = str(exc)
+        sent.append([f"bench-probe-{k}", t0, time.monotonic_ns(), ok])
+        k += 1
+        time.sleep(max(0.0, 0.1 - (time.monotonic_ns() - t0) / 1e9))
+    t0 = time.monotonic_ns()
+    try:
+        ok = request(path, "estop", 5.0, by="bench-estop")["ok"]
+    except OperatorError as exc:
+        ok = str(exc)
+    sent.append(["bench-estop", t0, time.monotonic_ns(), ok])
+    print(json.dumps(sent))
+
+
+def flood_main(args, config) -> None:
+    """The flood run (see the module doc)."""
+    window_ns = int(args.seconds * 1e9)
+    lead_ns = 3_000_000_000
+    period = 1.0 / config.loop.rate_hz
+    folder = tempfile.mkdtemp(prefix="fbbench-", dir="/tmp")
+    sock = os.path.join(folder, "c.sock")
+    bus, drives = simulated_drives(config, None, period)
+    master = Master(bus, config.profile, (config.axes.motor2, config.axes.motor5), period, service=drives.poll)
+    server = ControlServer(sock)
+    flooder = prober = None
+    handled: dict[str, int] = {}
+    try:
+        master.boot(3.0)
+        master.configure()
+        master.start()
+        drives.stop_thread()
+        total_s = (lead_ns + 3 * window_ns) / 1e9 + 10.0
+        daemon = Daemon(config, master, duration_s=total_s, out=lambda text: None, server=server)
+        t0 = time.monotonic_ns()
+        edge = [t0 + lead_ns + k * window_ns for k in range(3)]
+        operator = daemon._operator
+
+        def wrapped(cmd, request, peer):
+            by = request.get("by") or ""
+            if by.startswith("bench-"):
+                handled[by] = time.monotonic_ns()
+            if by.startswith("bench-probe-"):
+                return {"accepted": "stop", "cycle": daemon.cycle - 1, "pid": os.getpid(), "note": "probe"}
+            return operator(cmd, request, peer)
+        daemon._operator = wrapped
+        timed = TimedPoll(server, int((total_s + 5) * config.loop.rate_hz), 0, 0)
+        server.poll = timed
+        flooder = subprocess.Popen([sys.executable, __file__, "--flood-client", sock, str(args.flood),
+                                    str(total_s + 10), "--start-ns", str(edge[1])], stdin=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, text=True)
+        # The probes start 1 s into the flood window (the flood is held by then), the estop at its end.
+        prober = subprocess.Popen([sys.executable, __file__, "--probe", sock, str(edge[1] + 1_000_000_000),
+                                   str(edge[2])], stdout=subprocess.PIPE, text=True)
+        outcome = daemon.run()
+        probes = json.loads(prober.communicate(timeout=60)[0])
+        flooder.stdin.close()
+        flood_counts = json.loads(flooder.stdout.read().splitlines()[-1])
+        flooder.wait(60)
+        stop_cycle = daemon.stop_started_cycle
+    finally:
+        for p in (flooder, prober):
+            if p is not None and p.poll() is None:
+                p.kill()
+        server.close()
+        drives.start_thread()
+        master.shutdown()
+        drives.close()
+        drives.bus.shutdown()
+        bus.shutdown()
+        os.rmdir(folder) if os.path.isdir(folder) and not os.listdir(folder) else None
+
+    n = min(timed.n, daemon.stats.cycles)
+    at = np.frombuffer(timed.at, dtype=np.int64)[:n]
+    took = np.frombuffer(timed.took, dtype=np.int64)[:n]
+    wake = daemon.stats.window("wake_late")[-n:]
+    total = daemon.stats.window("total")[-n:]
+    print(f"# operator socket under a flood of {args.flood} connections, {platform.node()}, {os.cpu_count()} CPUs, "
+          f"Python {platform.python_version()}, {time.strftime('%Y-%m-%d %H:%M')}")
+    print(f"# policy of the loop thread: {os.sched_getscheduler(0)} (1 = SCHED_FIFO), outcome: {outcome.reason} "
+          f"(exit code {outcome.exit_code}); flood: {flood_counts}; server evicted {server.evicted}")
+    print()
+    print("| window | cycles | wake late median (µs) | p99 (µs) | max (µs) | total p99 (µs) | poll() median (µs) "
+          "| poll() p99 (µs) | poll() max (µs) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    skip_ns = 500_000_000
+    for name, start, end in (("idle", edge[0], edge[1]),
+                             (f"{args.flood} connections trickling, stop probes every 100 ms", edge[1], edge[2])):
+        sel = (at >= start + skip_ns) & (at < end)
+        w, t, p = wake[sel], total[sel], took[sel]
+        print(f"| {name} | {sel.sum()} | {us(w, 50):.1f} | {us(w, 99):.1f} | {w.max() / 1e3:.1f} | {us(t, 99):.1f} "
+              f"| {us(p, 50):.1f} | {us(p, 99):.1f} | {p.max() / 1e3:.1f} |")
+    lat = np.array([handled[by] - t0 for by, t0, _, ok in probes if ok is True and by in handled], dtype=np.int64)
+    rtt = np.array([t1 - t0 for by, t0, t1, ok in probes if ok is True], dtype=np.int64)
+    failed = [ok for *_, ok in probes if ok is not True]
+    print()
+    print(f"stop probes through the flood: {len(rtt)} answered, {len(failed)} failed {failed[:3]}; connect → "
+          f"handler (act) median {us(lat, 50) / 1e3:.2f} ms, p99 {us(lat, 99) / 1e3:.2f} ms, "
+          f"max {lat.max() / 1e6:.2f} ms; "
+          f"round trip median {us(rtt, 50) / 1e3:.2f} ms, p99 {us(rtt, 99) / 1e3:.2f} ms, max {rtt.max() / 1e6:.2f} ms")
+    by, t0, t1, ok = probes[-1]
+    if by in handled:
+        print(f"estop through the flood: {'accepted' if ok is True else ok}; connect → handler "
+              f"{(handled[by] - t0) / 1e6:.2f} ms (torque zero from the next cycle), reply after "
+              f"{(t1 - t0) / 1e6:.2f} ms; stop sequence from cycle {stop_cycle}; outcome exit code {outcome.exit_code}")
+    else:
+        print(f"estop through the flood: never reached the handler ({ok})")
+
+
 def hammer(path: str, start_ns: int, end_ns: int) -> None:
     """Client process: `status` back to back between start_ns and end_ns (CLOCK_MONOTONIC); JSON to stdout."""
     from fivebar_rt.ops.client import OperatorError, request
@@ -180,16 +316,25 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each window (s)")
     parser.add_argument("--clients", type=int, default=1, help="client processes in the hammer window")
     parser.add_argument("--hammer", nargs=3, metavar=("PATH", "START_NS", "END_NS"), help=argparse.SUPPRESS)
+    parser.add_argument("--flood", type=int, metavar="N", help="the flood run with N connections (module doc)")
     parser.add_argument("--flood-client", nargs=3, metavar=("PATH", "CONNECTIONS", "SECONDS"),
                         help="run only the flooding client (the tests use it)")
+    parser.add_argument("--start-ns", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--probe", nargs=3, metavar=("PATH", "START_NS", "END_NS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.hammer:
         return hammer(args.hammer[0], int(args.hammer[1]), int(args.hammer[2]))
+    if args.probe:
+        return probe(args.probe[0], int(args.probe[1]), int(args.probe[2]))
     if args.flood_client:
+        while time.monotonic_ns() < args.start_ns:
+            time.sleep(0.01)
         return flood(args.flood_client[0], int(args.flood_client[1]), float(args.flood_client[2]))
 
     config = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
     config = config.replace(safety=dataclasses.replace(config.safety, overrun_streak=10**9))   # count, don't stop
+    if args.flood:
+        return flood_main(args, config)
     window_ns = int(args.seconds * 1e9)
     lead_ns = 3_000_000_000                        # enabling + the approach (≈ 1.2 s) before window 1
     if 5 * args.seconds + 5 > 110:

@@ -67,6 +67,7 @@ from .protocol import (MAX_REQUEST_BYTES, PRIORITY_COMMANDS, SOCKET_MODE, Reques
 _monotonic_ns = time.monotonic_ns
 _PEERCRED = struct.Struct("3i")
 _READABLE = select.EPOLLIN | select.EPOLLPRI | select.EPOLLHUP | select.EPOLLERR
+_SWEEP_PER_POLL = 4        # timed-out connections closed per call (≈ 20 µs each): 4000/s, more than a flood can time out
 _SPARE_FDS = 256           # file descriptors left to the rest of the daemon (bus, log, pipes) under RLIMIT_NOFILE
 _UNIX_PATH_MAX = 107
 LISTEN_BACKLOG = 1024      # capped by net.core.somaxconn (4096 on current kernels)
@@ -290,14 +291,14 @@ class ControlServer:
 
     def _sweep(self, now_ns: int) -> None:
         """Answer and close connections that sent no complete request in time (checked ≈ every 100 ms; at most
-        accepts_per_poll per call, oldest first: the slots are in the order they were given)."""
+        _SWEEP_PER_POLL per call, oldest first: the slots are in the order they were given)."""
         expired = []
         for client in self._clients.values():
-            if now_ns - client.since_ns <= self.request_timeout_ns or len(expired) >= self.accepts_per_poll:
+            if now_ns - client.since_ns <= self.request_timeout_ns or len(expired) >= _SWEEP_PER_POLL:
                 break
             if not client.queued:
                 expired.append(client)
-        self._sweep_due_ns = now_ns + (0 if len(expired) >= self.accepts_per_poll else 100_000_000)
+        self._sweep_due_ns = now_ns + (0 if len(expired) >= _SWEEP_PER_POLL else 100_000_000)
         for client in expired:
             self._reply(client, self._timed_out, error=True)
 

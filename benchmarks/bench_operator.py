@@ -68,7 +68,8 @@ from fivebar_rt.ops.server import ControlServer  # noqa: E402
 def flood(path: str, connections: int, seconds: float, trickle_s: float = 0.3) -> None:
     """Client process: hold `connections` connections open to the socket, each sending one byte of a request line
     that never ends every trickle_s, reconnecting at once whenever the server drops one (the attack of issue 9 §2).
-    One JSON line on stdout when all are connected for the first time ({"holding": n}), one at the end (counts).
+    One JSON line on stdout once `connections` connections were made ({"flooding": n, "open": held now}), one
+    at the end (counts).
     Ends after `seconds`, on SIGTERM, or when stdin closes."""
     import selectors
     import signal
@@ -102,8 +103,8 @@ def flood(path: str, connections: int, seconds: float, trickle_s: float = 0.3) -
             for _ in range(connections - len(socks)):
                 if not connect():
                     break
-            if not announced and len(socks) == connections:
-                print(json.dumps({"holding": connections}), flush=True)
+            if not announced and made >= connections:             # as many made as asked: the flood is on
+                print(json.dumps({"flooding": connections, "open": len(socks)}), flush=True)
                 announced = True
             now = time.monotonic()
             for sock, state in socks.items():

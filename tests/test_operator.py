@@ -560,7 +560,7 @@ def test_estop_gets_through_a_flood_of_connections(tmp_path, short_dir, daemon_p
     flooder = flood_client(sock)
     try:
         first = read_lines_until(flooder.stdout, lambda lines: bool(lines))
-        assert json.loads(first[0]) == {"holding": 300}
+        assert json.loads(first[0])["flooding"] == 300
         # status still answers through the flood too (a complete line needs no slot).
         assert request(str(sock), "status", 10.0)["state"] == "track"
         t0 = time.monotonic()

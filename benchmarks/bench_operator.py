@@ -229,16 +229,16 @@ def flood_main(args, config) -> None:
                              (f"{args.flood} connections trickling, stop probes every 100 ms", edge[1], edge[2])):
         sel = (at >= start + skip_ns) & (at < end)
         w, t, p = wake[sel], total[sel], took[sel]
-        print(f"| {name} | {sel.sum()} | {us(w, 50):.1f} | {us(w, 99):.1f} | {w.max() / 1e3:.1f} | {us(t, 99):.1f} "
-              f"| {us(p, 50):.1f} | {us(p, 99):.1f} | {p.max() / 1e3:.1f} |")
+        print(f"| {name} | {sel.sum()} | {us(w, 50):.1f} | {us(w, 99):.1f} | {us(w, 100):.1f} | {us(t, 99):.1f} "
+              f"| {us(p, 50):.1f} | {us(p, 99):.1f} | {us(p, 100):.1f} |")
     lat = np.array([handled[by] - t0 for by, t0, _, ok in probes if ok is True and by in handled], dtype=np.int64)
     rtt = np.array([t1 - t0 for by, t0, t1, ok in probes if ok is True], dtype=np.int64)
     failed = [ok for *_, ok in probes if ok is not True]
     print()
     print(f"stop probes through the flood: {len(rtt)} answered, {len(failed)} failed {failed[:3]}; connect → "
           f"handler (act) median {us(lat, 50) / 1e3:.2f} ms, p99 {us(lat, 99) / 1e3:.2f} ms, "
-          f"max {lat.max() / 1e6:.2f} ms; "
-          f"round trip median {us(rtt, 50) / 1e3:.2f} ms, p99 {us(rtt, 99) / 1e3:.2f} ms, max {rtt.max() / 1e6:.2f} ms")
+          f"max {us(lat, 100) / 1e3:.2f} ms; "
+          f"round trip median {us(rtt, 50) / 1e3:.2f} ms, p99 {us(rtt, 99) / 1e3:.2f} ms, max {us(rtt, 100) / 1e3:.2f} ms")
     by, t0, t1, ok = probes[-1]
     if by in handled:
         print(f"estop through the flood: {'accepted' if ok is True else ok}; connect → handler "

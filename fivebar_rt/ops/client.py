@@ -116,8 +116,9 @@ def socket_owner(path: str) -> int:
         raise OperatorError(f"{path}: {exc.strerror}") from None
     refusing = f"refusing {path}:"
     if st.st_uid not in _trusted_uids():
+        trusted = " or ".join(dict.fromkeys(("root", _name(os.geteuid()), SERVICE_USER)))
         raise OperatorError(f"{refusing} its folder {folder} belongs to {_name(st.st_uid)} (uid {st.st_uid}), not to "
-                            f"root, {_name(os.geteuid())} or {SERVICE_USER}: not the daemon's socket; remove it")
+                            f"{trusted}: not the daemon's socket; remove it")
     if st.st_mode & 0o022:
         raise OperatorError(f"{refusing} its folder {folder} is writable by others (mode "
                             f"{stat.S_IMODE(st.st_mode):04o}): anyone could have put a socket there")

@@ -559,7 +559,8 @@ def test_estop_gets_through_a_flood_of_connections(tmp_path, short_dir, daemon_p
     wait_for_state(str(sock), "track", daemon)
     flooder = flood_client(sock)
     try:
-        first = read_lines_until(flooder.stdout, lambda lines: bool(lines))
+        first = read_lines_until(flooder.stdout, lambda lines: bool(lines),
+                                 context=lambda: f"daemon exit {daemon.proc.poll()}: {daemon.lines[-3:]}")
         assert json.loads(first[0])["flooding"] == 300
         # status still answers through the flood too (a complete line needs no slot).
         assert request(str(sock), "status", 10.0)["state"] == "track"
@@ -571,8 +572,8 @@ def test_estop_gets_through_a_flood_of_connections(tmp_path, short_dir, daemon_p
     finally:
         counts = end_flood(flooder) if flooder.poll() is None else {}
     print(f"\nestop under a 300-connection flood: reply {replied * 1e3:.0f} ms after the command started "
-          f"(Python start-up included), daemon exit 14 after {exited * 1e3:.0f} ms; flood {counts}")
-    assert estop.returncode == 0, estop.stderr
+          f"(Python start-up included), daemon exit {code} after {exited * 1e3:.0f} ms; flood {counts}")
+    assert estop.returncode == 0, (estop.stderr, f"daemon exit {code}", out.splitlines()[:2], daemon.lines[-3:])
     reply = json.loads(estop.stdout)
     assert reply["accepted"] == "estop" and reply["torque_zero_from_cycle"] == reply["cycle"] + 1
     assert code == FaultClass.ESTOP == 14 and "stopped: ESTOP: operator emergency stop" in out

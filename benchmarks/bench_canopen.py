@@ -50,6 +50,7 @@ sys.path.insert(0, str(REPO_ROOT))
 import canopen  # noqa: E402
 
 from fivebar_rt import rt  # noqa: E402
+from fivebar_rt.hardware import Power  # noqa: E402
 from fivebar_rt.fieldbus import AxisConfig, Master, load_profile, open_bus  # noqa: E402
 from fivebar_rt.fieldbus.cia402 import CiA402State, Target, next_controlword, state_from_statusword  # noqa: E402
 from fivebar_rt.sim.drives import SimDriveSet, StandInPlant  # noqa: E402
@@ -76,7 +77,7 @@ class Rig:
         self.master.start()
         if service_on_loop:
             self.sim.stop_thread()
-        self.master.request_enable()
+        self.master.enable()
 
     def close(self):
         self.master.shutdown(0.02)
@@ -107,7 +108,7 @@ class RawMode:
         self.rig.master._service = self.poll          # drives answer on this thread, timed
         for _ in range(20):
             self.cycle()
-        assert self.rig.master.enabled(), self.rig.master.states()
+        assert self.rig.master.power() is Power.ENABLED, self.rig.master.states()
 
     def cycle(self):
         m = self.rig.master

@@ -46,8 +46,7 @@ def daemon_case(config, seconds: float, drives_on_loop_thread: bool, log=None):
         outcome = daemon.run()
         return daemon, outcome
     finally:
-        drives.start_thread()
-        master.shutdown()
+        master.shutdown()        # on the loop thread, the service hook answers its frames
         drives.close()
         drives.bus.shutdown()
         bus.shutdown()

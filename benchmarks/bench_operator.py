@@ -160,8 +160,7 @@ def main(argv=None):
             if c.poll() is None:
                 c.kill()
         server.close()
-        drives.start_thread()
-        master.shutdown()
+        master.shutdown()        # the service hook answers its frames
         drives.close()
         drives.bus.shutdown()
         bus.shutdown()

@@ -10,9 +10,16 @@ one cycle (a `Fault`), never as exceptions out of the cycle.
 Between cycles, on the same thread, the loop serves the operator socket
 (ops/server.py: bounded, non-blocking, a status reply only in the cycle's
 slack) and pets the systemd watchdog. docs/architecture.md walks through it.
+
+The daemon sees the drives through `hardware.Hardware` only (read, write,
+enable, quick_stop, disable, health, power); `run()` builds the CANopen
+master behind it. The phases and their timing are `sequence.PhaseSequencer`
+(shared with replay --rerun), the operator's commands `commands.py`, the
+status and the summary `report.py`.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -27,16 +34,17 @@ from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
 from .daemon_config import DaemonConfig
-from .fieldbus import CiA402State, FieldbusError, Master, emcy_text, open_bus
+from .commands import OperatorCommands, setup_handler
+from .fieldbus import FieldbusError, Master, open_bus
+from .hardware import Hardware, Power
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
 from .model import FiveBar
 from .ops.protocol import encode_reply
+from .report import STATUS_WINDOW_CYCLES, summary_text
 from .rt import DeadlineClock, TimingStats, apply_realtime, gc_frozen
 from .safety import Fault, FaultClass, Guard
-from .trajectory import JointTrajectory, Path, TrajectoryError, check_workspace, joint_trajectory, point_to_point
-
-STOPPED_STATES = frozenset({CiA402State.SWITCH_ON_DISABLED, CiA402State.READY_TO_SWITCH_ON,
-                            CiA402State.NOT_READY_TO_SWITCH_ON, CiA402State.FAULT})
+from .sequence import PhaseSequencer
+from .trajectory import JointTrajectory, Path, TrajectoryError, approach_path, check_workspace, joint_trajectory
 # The order Daemon._record builds its tuple in; a record layout change must change both.
 _RECORD_ORDER = ("cycle", "t", "th2", "th5", "w2", "w5", "th2_ref", "th5_ref", "w2_ref", "w5_ref", "a2_ref",
                  "a5_ref", "x", "y", "x_ref", "y_ref", "tau2", "tau5", "tau2_actual", "tau5_actual", "s2", "s5",
@@ -49,8 +57,10 @@ _SAT2, _SAT5, _MISS2, _MISS5 = (int(f) for f in (Flag.SATURATED_2, Flag.SATURATE
 _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag.OVERRUN_SLOW_CYCLE,
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
-STATE_NAMES = {Phase.NONE: "enabling", Phase.APPROACH: "approach", Phase.TRACK: "track", Phase.STOP: "stopping"}
-STATUS_WINDOW_CYCLES = 1000        # `status` percentiles: the last second at 1 kHz (≈ 50 µs to compute)
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -63,14 +73,15 @@ class Outcome:
 
 
 class Daemon:
-    def __init__(self, config: DaemonConfig, master: Master, *, duration_s: float | None = None,
-                 log: LogWriter | None = None, out=None, server=None, calibration_note: str = ""):
-        self.config, self.master, self.log = config, master, log
+    def __init__(self, config: DaemonConfig, hardware: Hardware, *, duration_s: float | None = None,
+                 log: LogWriter | None = None, out=None, server=None, calibration_note: str = "",
+                 bus_text: str | None = None):
+        self.config, self.hardware, self.log = config, hardware, log
         self.server = server                     # the operator socket (ops.server.ControlServer), or None
-        self.bus_text = str(dict(config.bus))      # run() says "simulated drives" in --sim
+        self.bus_text = bus_text or str(dict(config.bus))   # run() says "simulated drives" in --sim
         self.calibration_note = calibration_note
         self.started_ns = time.monotonic_ns()
-        self.out = out or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.out = out or _say
         self.period_s = 1.0 / config.loop.rate_hz
         self.duration_s = duration_s if duration_s is not None else config.trajectory.duration_s
         self.robot = FiveBar(config.robot.robot)
@@ -86,18 +97,15 @@ class Daemon:
         self.step = ControlStep(self.robot, controller, self.track_trajectory, self.period_s,
                                 config.controllers.estimator.velocity_bandwidth_hz,
                                 config.robot.motors.torque_limit_nm)
-        self.phase = Phase.NONE
+        self.seq = PhaseSequencer(self.period_s, self.duration_s,
+                                  round(config.loop.enable_timeout_s * config.loop.rate_hz))
         self.stop_request: str | None = None     # set by a signal handler or an operator command
         self.fault: Fault | None = None
         self.fault_detail = ""
         self.refused: FaultClass | None = None   # a non-fault stop that still ends non-zero
         self.stop_unconfirmed = False
         self.cycle = 0
-        self.phase_start_cycle = 0
-        self.motion_start_cycle = None   # first approach cycle: cycle 0 of the log
-        self.track_start_cycle = 0       # t = 0 of the log (planned when the approach starts)
-        self.approach_cycles = 0
-        self.stop_started_cycle = self.stop_done_cycle = None
+        self.stop_done_cycle: int | None = None
         self.slow_streak = 0                     # consecutive slow cycles of our own making (safety.overrun_streak)
         self.error_sq_sum, self.error_max, self.error_n = 0.0, 0.0, 0
         self.tau2 = self.tau5 = 0.0              # last commanded torques (for `status`)
@@ -107,6 +115,7 @@ class Daemon:
             max(1, min(round(0.1 * config.loop.rate_hz), int(watchdog_s / 4 * config.loop.rate_hz)))
         self.watchdog_due = 0
         self.ready_sent = False
+        self._operator = OperatorCommands(self)  # the socket's handler, served between cycles
         if server is not None:                   # first calls allocate and import (≈ 10 ms): not in the loop
             self.stats.recent_summary(STATUS_WINDOW_CYCLES)
             warm = TimingStats(self.period_s, capacity=4)
@@ -122,10 +131,10 @@ class Daemon:
         for warning in apply_realtime(self.config.loop.rt_priority, self.config.loop.cpus,
                                       self.config.loop.lock_memory):
             self.out(f"fivebar-rt: warning: {warning}")
-        self.master.request_enable()
-        self._enter(Phase.NONE)
+        seq = self.seq
+        self.hardware.enable()
+        seq.enter(Phase.NONE, self.cycle)
         self._event("state", "enabling drives")
-        enable_deadline = round(self.config.loop.enable_timeout_s * self.config.loop.rate_hz)
         with gc_frozen():
             self.clock.start()
             while True:
@@ -135,59 +144,59 @@ class Daemon:
                 if self.watchdog_every and self.cycle >= self.watchdog_due and self.stats.overrun_streak == 0:
                     notify.watchdog()                  # only from a loop whose cycles are on time
                     self.watchdog_due = self.cycle + self.watchdog_every
-                if self.phase == Phase.NONE:
-                    if self.master.enabled():
+                if seq.phase == Phase.NONE:
+                    if self.hardware.power() == Power.ENABLED:
                         self._begin_approach()
-                    elif self.cycle - self.phase_start_cycle > enable_deadline:
+                    elif seq.enable_timed_out(self.cycle):
                         return self._setup_failure("drives did not reach Operation enabled within "
                                                    f"{self.config.loop.enable_timeout_s} s (states: {self._states()})")
-                elif self.phase == Phase.APPROACH and self.cycle - self.phase_start_cycle >= self.approach_cycles:
+                elif seq.approach_over(self.cycle):
                     self._begin_tracking()
-                elif self.phase == Phase.TRACK and self.duration_s is not None \
-                        and (self.cycle - self.track_start_cycle) * self.period_s >= self.duration_s:
+                elif seq.duration_reached(self.cycle):
                     self.stop_request = self.stop_request or "duration reached"
-                if self.stop_request and self.phase != Phase.STOP:
+                if self.stop_request and seq.phase != Phase.STOP:
                     self._begin_stop()
-                if self.phase == Phase.STOP and self._stop_sequence_done():
+                if seq.phase == Phase.STOP and self._stop_sequence_done():
                     self.stop_done_cycle = self.cycle
                     break
         return self._finish()
 
     def _cycle(self) -> None:
-        master = self.master
+        hardware, seq = self.hardware, self.seq
         wake_late_ns = self.clock.wait()                           # sleep to the absolute deadline
         woke_ns = time.monotonic_ns()
         woke_cpu_ns = time.thread_time_ns()
-        master.send_sync()                                         # the drives sample now (+ our heartbeat)
-        feedback = master.collect(self.clock.deadline_ns + self.tpdo_wait_ns)   # both TPDOs, or the deadline
+        # SYNC (+ our heartbeat), then both TPDOs or the deadline
+        feedback = hardware.read(self.clock.deadline_ns + self.tpdo_wait_ns)
         read_ns = time.monotonic_ns()
         axis2, axis5 = feedback.axes
         th2, th5 = axis2.angle_rad, axis5.angle_rad
-        if feedback.emcy:                                          # rare: each EMCY frame becomes an event
-            self._emcy_events(feedback.emcy)
+        if feedback.events:                                        # rare: each EMCY frame becomes an event
+            self._emcy_events()
 
         tau2 = tau5 = 0.0
-        flags = _PHASE_BITS[self.phase]
-        if self.phase == Phase.APPROACH or self.phase == Phase.TRACK:
-            t = (self.cycle - self.phase_start_cycle) * self.period_s
+        phase = seq.phase
+        flags = _PHASE_BITS[phase]
+        if phase == Phase.APPROACH or phase == Phase.TRACK:
+            t = seq.t(self.cycle)
             out = self.step.compute(t, th2, th5)                   # estimate, reference, control
             tau2, tau5 = out.tau2, out.tau5
             ref = self.step.ref
-            fault = self.guard.check(feedback, th2, th5, self.step.state.links, ref.x, ref.y,
+            fault = self.guard.check(hardware.health(), th2, th5, self.step.state.links, ref.x, ref.y,
                                      tau2, tau5, self.slow_streak)   # limits, watchdogs
             if fault is not None:
                 self._on_fault(fault)
                 tau2 = tau5 = 0.0
-            elif self.phase == Phase.TRACK:
+            elif phase == Phase.TRACK:
                 self._accumulate_error()
             saturated = self.step.saturated
             flags |= (_SAT2 if saturated & SATURATED_2 else 0) | (_SAT5 if saturated & SATURATED_5 else 0)
-        elif self.phase == Phase.NONE:
-            fault = self.guard.check_drives(feedback)
+        elif phase == Phase.NONE:
+            fault = self.guard.check_drives(hardware.health())
             if fault is not None:
                 self._on_fault(fault)
         computed_ns = time.monotonic_ns()
-        master.command(tau2, tau5)                                 # RPDOs: applied at the next SYNC
+        hardware.write(tau2, tau5)                                 # RPDOs: applied at the next SYNC
         done_ns = time.monotonic_ns()
         self.tau2, self.tau5 = tau2, tau5
 
@@ -199,7 +208,7 @@ class Daemon:
         # TPDO checks catch a loop that stalls.
         own_work = time.thread_time_ns() - woke_cpu_ns > self.clock.period_ns // 2
         self.slow_streak = self.slow_streak + 1 if overrun == "slow_cycle" and own_work else 0
-        if self.log is not None and self.motion_start_cycle is not None:   # one record to the logger
+        if self.log is not None and seq.motion_start_cycle is not None:   # one record to the logger
             handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
             if overrun is not None:
@@ -211,16 +220,14 @@ class Daemon:
             self.stats.record_log(time.monotonic_ns() - handoff_ns)
         self.cycle += 1
 
-    # --- phases ------------------------------------------------------------------------------
-    def _enter(self, phase: Phase) -> None:
-        self.phase, self.phase_start_cycle = phase, self.cycle
-
+    # --- phases (their timing: sequence.PhaseSequencer) --------------------------------------
     def _begin_approach(self) -> None:
         if not self.ready_sent:                # systemd (Type=notify): the drives are enabled
             notify.ready()
             self.ready_sent = True
-        axis2, axis5 = self.master.feedback.axes
-        approach = approach_path(self.robot, self.path, self.config, axis2.angle_rad, axis5.angle_rad)
+        axis2, axis5 = self.hardware.feedback.axes
+        approach = approach_path(self.robot, self.path, self.config.trajectory.approach_speed_mps,
+                                 axis2.angle_rad, axis5.angle_rad)
         x, y = approach.config.start_m
         start = approach.config.end_m
         try:
@@ -230,12 +237,9 @@ class Daemon:
             self.stop_request = f"approach refused: {exc}"
             self.refused = FaultClass.TRAJECTORY
             return
-        self.approach_cycles = math.ceil(approach.duration_s / self.period_s)
-        self.motion_start_cycle = self.cycle
-        self.track_start_cycle = self.cycle + self.approach_cycles
+        self.seq.begin_approach(self.cycle, approach.duration_s)
         self.step.reset(JointTrajectory(self.robot, approach))
         self.guard.set_tracking(False)
-        self._enter(Phase.APPROACH)
         self._event("state", f"approach: {math.hypot(start[0] - x, start[1] - y) * 1e3:.1f} mm to the path's "
                              f"start in {approach.duration_s:.2f} s")
 
@@ -243,24 +247,23 @@ class Daemon:
         # Filters keep their state: the approach ends at rest where the path starts.
         self.step.trajectory = self.track_trajectory
         self.guard.set_tracking(True)
-        self._enter(Phase.TRACK)
+        self.seq.begin_tracking(self.cycle)
         self._event("state", f"tracking {self.path.config.kind}")
 
     def _begin_stop(self) -> None:
-        self._enter(Phase.STOP)
-        self.stop_started_cycle = self.cycle
-        self.master.request_quick_stop()
+        self.seq.begin_stop(self.cycle)
+        self.hardware.quick_stop()
         notify.stopping()
         self._event("state", f"stopping: {self.stop_request}")
 
     def _stop_sequence_done(self) -> bool:
         """Quick stop, then disable; done when every drive is disabled or the bound is reached."""
-        states = self.master.states()
-        if all(s in STOPPED_STATES for s in states):
+        power = self.hardware.power()
+        if power == Power.DISABLED:
             return True
-        if all(s == CiA402State.QUICK_STOP_ACTIVE or s in STOPPED_STATES for s in states):
-            self.master.request_disable()
-        if self.cycle - self.phase_start_cycle >= self.config.safety.stop_timeout_cycles:
+        if power == Power.QUICK_STOPPED:
+            self.hardware.disable()
+        if self.seq.stop_timed_out(self.cycle, self.config.safety.stop_timeout_cycles):
             self.stop_unconfirmed = True
             return True
         return False
@@ -272,70 +275,15 @@ class Daemon:
             self.stop_request = f"{fault.name}: {fault.meaning} ({self.guard.detail})"
             self._event("fault", self.stop_request, code=int(fault.fault_class))
 
-    # --- the operator socket (served on this thread between cycles, see ops/server.py) -------
-    def _operator(self, cmd: str, request: dict, peer) -> dict:
-        if cmd == "status":
-            return self.status()
-        who = f"{request.get('by') or 'operator'} ({peer})"
-        done = self.cycle - 1                      # the last cycle run; the next one sees the request
-        if cmd == "estop":
-            self._event("command", f"estop: {who}")
-            if self.fault is None:
-                self.guard.detail = f"{who}, over the control socket"
-                self._on_fault(Fault.ESTOP)        # the stop sequence begins before the next cycle: torque 0
-                note = "torque zero from the next cycle, then quick stop and disable"
-            else:
-                note = f"already stopping for {self.fault.name}"
-            return {"accepted": "estop", "cycle": done, "torque_zero_from_cycle": done + 1, "pid": os.getpid(),
-                    "note": note, "exit_code": int(self.fault.fault_class)}
-        self._event("command", f"stop: {who}")
-        self.stop_request = self.stop_request or f"operator stop: {who}"
-        return {"accepted": "stop", "cycle": done, "pid": os.getpid(), "note": f"stopping: {self.stop_request}"}
-
-    def status(self) -> dict:
-        """What `fivebar-rt status` shows; built on this thread only when asked (≈ 50–100 µs, a small window)."""
-        stats, fb, step, ref = self.stats, self.master.feedback, self.step, self.step.ref
-        timing: dict = {"window_cycles": min(STATUS_WINDOW_CYCLES, stats.cycles, stats.capacity)}
-        for metric, figures in stats.recent_summary(STATUS_WINDOW_CYCLES).items():
-            timing[metric] = {k: v / 1e3 for k, v in figures.items()}
-        moving = self.phase == Phase.APPROACH or self.phase == Phase.TRACK
-        tracking = self.phase == Phase.TRACK
-        axis2, axis5 = fb.axes
-        fault = None
-        if self.fault is not None:
-            fault = {"name": self.fault.name, "class": self.fault.fault_class.name,
-                     "exit_code": int(self.fault.fault_class), "reason": self.stop_request, "detail": self.fault_detail}
-        elif self.refused is not None:
-            fault = {"name": self.refused.name, "class": self.refused.name, "exit_code": int(self.refused),
-                     "reason": self.stop_request, "detail": ""}
-        return {
-            "state": STATE_NAMES[self.phase], "pid": os.getpid(), "version": __version__,
-            "uptime_s": (time.monotonic_ns() - self.started_ns) / 1e9, "rate_hz": self.config.loop.rate_hz,
-            "config": self.config.source, "bus": self.bus_text,
-            "controller": self.config.controller,
-            "trajectory": {"kind": self.path.config.kind, "phase": STATE_NAMES[self.phase],
-                           "t_s": (self.cycle - self.track_start_cycle) * self.period_s if tracking else None,
-                           "duration_s": self.duration_s},
-            "cycle": self.cycle, "cycles": stats.cycles, "missed_deadlines": self.clock.missed,
-            "overruns": {"late_wake": stats.overruns["late_wake"], "slow_cycle": stats.overruns["slow_cycle"],
-                         "streak": stats.overrun_streak},
-            "timing_us": timing,
-            "tracking": {"error_mm": math.hypot(step.x - ref.x, step.y - ref.y) * 1e3 if moving else None,
-                         "rms_mm": self.tracking_rms_mm, "max_mm": self.error_max * 1e3 if self.error_n else None,
-                         "tracked_s": self.tracked_s},
-            "joints": {"th2_deg": math.degrees(axis2.angle_rad), "th5_deg": math.degrees(axis5.angle_rad),
-                       "tau2_nm": self.tau2, "tau5_nm": self.tau5},
-            "drives": [{"node_id": a.node_id, "state": a.state.name, "statusword": a.statusword} for a in fb.axes],
-            "bus_frames": {"tpdo": fb.tpdo, "late": fb.late, "malformed": fb.malformed, "unknown": fb.unknown},
-            "fault": fault, "stop_request": self.stop_request,
-            "calibration": self.calibration_note,
-            "log": None if self.log is None else {"dropped": self.log.dropped},
-            "socket": None if self.server is None else {
-                "path": self.server.path, "requests": self.server.requests, "errors": self.server.errors,
-                "busiest_us": self.server.busiest_ns / 1e3},
-        }
-
     # --- bookkeeping (outside the control law; cheap, no allocation on the hot path) ----------
+    @property
+    def tracking_rms_mm(self) -> float:
+        return math.sqrt(self.error_sq_sum / self.error_n) * 1e3 if self.error_n else math.nan
+
+    @property
+    def tracked_s(self) -> float:
+        return self.error_n * self.period_s
+
     def _accumulate_error(self) -> None:
         ref = self.step.ref
         error = math.hypot(self.step.x - ref.x, self.step.y - ref.y)
@@ -348,38 +296,37 @@ class Daemon:
         """The cycle's record, in CYCLE_FIELD_NAMES order (checked at import against _RECORD_ORDER).
 
         One tuple display: 1.17 µs against 1.47 µs for filling a list by field index (tight loop)."""
-        step, ref, out = self.step, self.step.ref, self.step.out
-        if self.phase == Phase.APPROACH or self.phase == Phase.TRACK:
+        step, ref, out, seq = self.step, self.step.ref, self.step.out, self.seq
+        if seq.phase == Phase.APPROACH or seq.phase == Phase.TRACK:
             x, y, x_ref, y_ref = step.x, step.y, ref.x, ref.y
         else:
             x = y = x_ref = y_ref = math.nan
         wake_late_us = wake_late_ns / 1e3
-        return (self.cycle - self.motion_start_cycle, (self.cycle - self.track_start_cycle) * self.period_s,
+        return (self.cycle - seq.motion_start_cycle, (self.cycle - seq.track_start_cycle) * self.period_s,
                 th2, th5, step.state.w2, step.state.w5, ref.th2, ref.th5, ref.w2, ref.w5, ref.a2, ref.a5,
                 x, y, x_ref, y_ref, tau2, tau5, axis2.torque_actual_nm, axis5.torque_actual_nm,
                 out.s2, out.s5, out.sdot2, out.sdot5, axis2.statusword, axis5.statusword,
                 wake_late_us, wait_ns / 1e3, compute_ns / 1e3, self.period_s * 1e6 + wake_late_us,
                 flags | (_OVERFLOW if self.log.dropped else 0))
 
-    def _emcy_events(self, queue) -> None:
-        while queue:
-            e = queue.popleft()
-            self._event("emcy", f"node {e.node_id}: EMCY 0x{e.code:04X} ({emcy_text(e.code)}), "
-                                f"error register 0x{e.register:02X}, data {e.data.hex(' ')}", e.code)
+    def _emcy_events(self) -> None:
+        for code, text in self.hardware.drain_events():
+            self._event("emcy", text, code)
 
     def _event(self, kind: str, text: str, code: int = 0) -> None:
         if self.log is not None:
-            if self.motion_start_cycle is None:   # before the approach is planned: no log time yet
+            seq = self.seq
+            if seq.motion_start_cycle is None:    # before the approach is planned: no log time yet
                 self.log.event(0, math.nan, kind, text, code)
             else:
-                self.log.event(self.cycle - self.motion_start_cycle,
-                               (self.cycle - self.track_start_cycle) * self.period_s, kind, text, code)
+                self.log.event(self.cycle - seq.motion_start_cycle,
+                               (self.cycle - seq.track_start_cycle) * self.period_s, kind, text, code)
         if kind == "state" or kind == "fault":
             notify.status(text)                # `systemctl status` shows the phase (no-op outside systemd)
         self.out(f"fivebar-rt: {text}")
 
     def _states(self) -> str:
-        return ", ".join(f"node {a.node_id}: {s.name}" for a, s in zip(self.master.feedback.axes, self.master.states()))
+        return self.hardware.state_text()
 
     def _install_signal_handlers(self) -> None:
         def request_stop(signum, _frame):
@@ -389,7 +336,7 @@ class Daemon:
 
     def _setup_failure(self, text: str) -> Outcome:
         self._event("fault", text, code=int(FaultClass.SETUP))
-        self.master.request_disable()
+        self.hardware.disable()
         return Outcome(int(FaultClass.SETUP), text)
 
     def _finish(self) -> Outcome:
@@ -401,41 +348,6 @@ class Daemon:
         if self.refused is not None:
             return Outcome(int(self.refused), self.stop_request)
         return Outcome(0, self.stop_request or "stopped")
-
-    @property
-    def tracking_rms_mm(self) -> float:
-        return math.sqrt(self.error_sq_sum / self.error_n) * 1e3 if self.error_n else math.nan
-
-    @property
-    def tracked_s(self) -> float:
-        return self.error_n * self.period_s
-
-    def summary(self, outcome: Outcome) -> str:
-        s = self.stats.summary()
-        us = lambda m, q: s[m][q] / 1e3  # noqa: E731
-        rms = self.tracking_rms_mm
-        lines = [
-            f"stopped: {outcome.reason} (exit code {outcome.exit_code})",
-            f"cycles: {s['cycles']} at {self.config.loop.rate_hz:g} Hz, tracked {self.tracked_s:.2f} s; "
-            f"overruns: {s['overruns']['late_wake']} late wake, {s['overruns']['slow_cycle']} slow cycle; "
-            f"missed deadlines: {self.clock.missed}",
-            "timing (µs)    median     p99   p99.9     max",
-        ]
-        for metric in ("wake_late", "wait", "compute", "total") + (("log",) if self.log is not None else ()):
-            lines.append(f"  {metric:<10} {us(metric, 'median'):8.1f}{us(metric, 'p99'):8.1f}"
-                         f"{us(metric, 'p999'):8.1f}{us(metric, 'max'):8.1f}")
-        lines.append(f"tracking error: RMS {rms:.4f} mm, max {self.error_max * 1e3:.4f} mm")
-        fb = self.master.feedback
-        lines.append(f"bus: {fb.tpdo} TPDOs, {fb.malformed} malformed and {fb.unknown} unknown frames ignored")
-        if self.log is not None:
-            lines.append(f"log: {self.log.dropped} records dropped")
-        return "\n".join(lines)
-
-
-def approach_path(robot: FiveBar, path: Path, config: DaemonConfig, th2: float, th5: float) -> Path:
-    """The minimum-jerk move from where the motors are to the path's start (replay re-derives it)."""
-    x, y, _, _ = robot.forward_kinematics(th2, th5)
-    return point_to_point((x, y), path.sample(0.0)[:2], config.trajectory.approach_speed_mps)
 
 
 def log_metadata(config: DaemonConfig, sim: bool) -> dict[str, str]:
@@ -461,13 +373,17 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
     On a real bus with incremental encoders, the zero offsets come from the
     calibration file, and the drives are not enabled without a valid one.
     Returns the outcome and the summary text.
-    """
-    from .ops.calibration import CalibrationError, calibrated_axes, check_positions, invalidate, now_text
 
-    say = out or (lambda text: print(text, file=sys.stderr, flush=True))
+    Each resource registers its clean-up on one ExitStack as it is acquired, so
+    the stop undoes them in reverse: torque 0 and disable (the calibration
+    invalidated if a drive rebooted), the drives and buses closed, the socket
+    closed, the log finalised last.
+    """
+    from .ops.calibration import CalibrationError, calibrated_axes, check_positions
+
+    say = out or _say
     period_s = 1.0 / config.loop.rate_hz
-    log = bus = master = drives = server = None
-    try:
+    with contextlib.ExitStack() as stack:
         refusal = None
         try:
             calibrated, calibration_note = calibrated_axes(config, sim=sim)
@@ -476,32 +392,30 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
             refusal, calibration_note = str(exc), "none"
         calibration_file = None if sim or config.profile.position.absolute else config.operator.calibration_file
         axes = (config.axes.motor2, config.axes.motor5)
+        log = None
         if log_path:   # first: a log that cannot be written stops us before the drives are touched
-            log_path = time.strftime(log_path)   # run-%Y%m%d-%H%M%S.mcap: one new file per start of the service
-            robot = FiveBar(config.robot.robot)
-            log = LogWriter(log_path, config=config, metadata=log_metadata(config, sim),
-                            rate_hz=config.loop.rate_hz, linkage=(robot.geometry, robot.assembly),
-                            **config.log.writer_settings())
-            log.start()
+            log = _start_log(stack, config, time.strftime(log_path), sim, say)   # one new file per start
         server, problem = open_control_socket(config, sim, socket_path, say)
+        if server is not None:
+            stack.callback(server.close)   # the daemon no longer answers: clients see it gone
         if problem:
             return _refused(FaultClass.SETUP, problem, say)
-        early: dict[str, str] = {}   # stop/estop asked during set-up: the drives are not enabled
-        if threading.current_thread() is threading.main_thread():
-            def stop_during_setup(signum, _frame):   # the Daemon installs its own handlers later
-                early.setdefault("stop", f"signal {signal.Signals(signum).name}")
-            signal.signal(signal.SIGINT, stop_during_setup)
-            signal.signal(signal.SIGTERM, stop_during_setup)
+        early = _stop_requests_during_setup()   # stop/estop asked during set-up: the drives are not enabled
         if server is not None:
-            server.start_thread(_setup_handler(config, early))   # no deadline to protect yet
+            server.start_thread(setup_handler(config, early))   # no deadline to protect yet
         notify.status("booting and configuring the drives")
+        drives = None
         if sim:
             bus, drives = simulated_drives(config, plant, period_s)
+            stack.callback(bus.shutdown)
+            stack.callback(_close_drives, drives)
         else:
             bus = open_bus(config.bus, config.source, "bus")
-        # Simulated drives answer inside send_sync()/collect() through the master's service hook:
+            stack.callback(bus.shutdown)
+        # Simulated drives answer inside read() through the master's service hook:
         # on the loop's thread, so they never hold the GIL when the loop should wake.
         master = Master(bus, config.profile, axes, period_s, service=drives.poll if drives is not None else None)
+        stack.callback(_shutdown_drives, master, calibration_file, say)
         try:
             master.boot(config.loop.boot_timeout_s)
             master.configure()
@@ -519,50 +433,70 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
                 return _stopped_during_setup(early, say)
             return Outcome(int(FaultClass.SETUP), str(exc)), f"stopped: {exc}"
         if drives is not None:
-            drives.stop_thread()   # from here on the loop's thread polls them
+            drives.stop_thread()   # from here on the loop's thread polls them (the shutdown frames too)
         if server is not None:
             server.stop_thread()   # from here on the loop's thread serves it, between cycles
         if early:                  # asked while the master started
             return _stopped_during_setup(early, say)
         say(f"fivebar-rt: zero offsets: {calibration_note}")
         daemon = Daemon(config, master, duration_s=duration_s, log=log, out=say, server=server,
-                        calibration_note=calibration_note)
-        if sim:
-            daemon.bus_text = "simulated drives"
+                        calibration_note=calibration_note, bus_text="simulated drives" if sim else None)
         try:
             outcome = daemon.run()
         except TrajectoryError as exc:
             outcome = Outcome(int(FaultClass.TRAJECTORY), str(exc))
-        if server is not None:
-            server.close()         # the daemon no longer answers: clients see it gone at once
-        return outcome, daemon.summary(outcome)
-    finally:
-        if server is not None:
-            server.close()
-        if drives is not None:
-            drives.start_thread()  # serve the shutdown frames
-        if master is not None:
-            master.shutdown()
-            rebooted = sorted(master.feedback.booted_unexpectedly)
-            if rebooted and calibration_file:
-                who = ", ".join(f"node {n}" for n in rebooted)
-                reason = (f"{who} sent a boot-up frame while the daemon ran (power cycle, seen {now_text()}): "
-                          "its encoder count restarted")
-                try:
-                    if invalidate(calibration_file, reason):
-                        say(f"fivebar-rt: calibration {calibration_file} invalidated: {reason}")
-                except CalibrationError as exc:
-                    say(f"fivebar-rt: warning: {exc}")
-        if log is not None:
-            try:
-                log.close()
-            except LogError as exc:   # the drives are already stopped; say what the log lost
-                say(f"fivebar-rt: error: log: {exc}")
-        if drives is not None:
-            drives.close()
-            drives.bus.shutdown()
-        if bus is not None:
-            bus.shutdown()
+        return outcome, summary_text(daemon, outcome)
+
+
+def _start_log(stack: contextlib.ExitStack, config: DaemonConfig, path: str, sim: bool, say) -> LogWriter:
+    robot = FiveBar(config.robot.robot)
+    log = LogWriter(path, config=config, metadata=log_metadata(config, sim), rate_hz=config.loop.rate_hz,
+                    linkage=(robot.geometry, robot.assembly), **config.log.writer_settings())
+    log.start()
+    stack.callback(_close_log, log, say)
+    return log
+
+
+def _close_log(log: LogWriter, say) -> None:
+    try:
+        log.close()
+    except LogError as exc:   # the drives are already stopped; say what the log lost
+        say(f"fivebar-rt: error: log: {exc}")
+
+
+def _stop_requests_during_setup() -> dict[str, str]:
+    """SIGINT/SIGTERM noted as a stop until the Daemon installs its own handlers."""
+    early: dict[str, str] = {}
+    if threading.current_thread() is threading.main_thread():
+        def stop_during_setup(signum, _frame):
+            early.setdefault("stop", f"signal {signal.Signals(signum).name}")
+        signal.signal(signal.SIGINT, stop_during_setup)
+        signal.signal(signal.SIGTERM, stop_during_setup)
+    return early
+
+
+def _shutdown_drives(master: Master, calibration_file, say) -> None:
+    """Torque 0 and disable (bounded); a drive that rebooted meanwhile lost its zero: the calibration goes."""
+    from .ops.calibration import CalibrationError, invalidate, now_text
+
+    problem = master.shutdown()
+    if problem:
+        say(f"fivebar-rt: warning: {problem}")
+    rebooted = sorted(master.feedback.booted_unexpectedly)
+    if rebooted and calibration_file:
+        who = ", ".join(f"node {n}" for n in rebooted)
+        reason = (f"{who} sent a boot-up frame while the daemon ran (power cycle, seen {now_text()}): "
+                  "its encoder count restarted")
+        try:
+            if invalidate(calibration_file, reason):
+                say(f"fivebar-rt: calibration {calibration_file} invalidated: {reason}")
+        except CalibrationError as exc:
+            say(f"fivebar-rt: warning: {exc}")
+
+
+def _close_drives(drives) -> None:
+    drives.close()
+    drives.bus.shutdown()
 
 
 def _stopped_during_setup(early: dict, say) -> tuple[Outcome, str]:
@@ -608,21 +542,6 @@ def open_control_socket(config: DaemonConfig, sim: bool, socket_path: str | None
         say(f"fivebar-rt: warning: no operator socket: {'; '.join(errors)}")
         return None, None
     return None, errors[0] + " (set operator.socket or --socket)"
-
-
-def _setup_handler(config: DaemonConfig, early: dict):
-    """Requests while the drives are set up (served from a thread: no loop runs yet)."""
-    started = time.monotonic()
-
-    def handle(cmd: str, request: dict, peer) -> dict:
-        if cmd == "status":
-            return {"state": "setup", "pid": os.getpid(), "version": __version__,
-                    "uptime_s": time.monotonic() - started, "config": config.source, "controller": config.controller,
-                    "trajectory": {"kind": config.trajectory.path.kind}, "rate_hz": config.loop.rate_hz}
-        early.setdefault(cmd, f"{request.get('by') or 'operator'} ({peer})")
-        return {"accepted": cmd, "cycle": None, "pid": os.getpid(),
-                "note": "during set-up: the drives will not be enabled"}
-    return handle
 
 
 def simulated_drives(config: DaemonConfig, plant, period_s: float):

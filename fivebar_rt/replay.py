@@ -19,7 +19,6 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -472,9 +471,9 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     """
     from .control.build import build_controller, with_overrides
     from .cycle import ControlStep
-    from .loop import approach_path
     from .model import FiveBar, KinematicsError
-    from .trajectory import JointTrajectory, Path as TaskPath, joint_trajectory, point_to_point
+    from .sequence import PhaseSequencer
+    from .trajectory import JointTrajectory, Path as TaskPath, approach_path, joint_trajectory, point_to_point
 
     name = controller or config.controller
     overrides = dict(overrides or {})
@@ -513,13 +512,13 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     logged2, logged5 = log["tau2"][:n].tolist(), log["tau5"][:n].tolist()
     is_moving = moving.tolist()
 
-    switch = 0               # cycle index at which the tracked path starts (t = 0)
+    # The daemon's own phase sequence over the logged cycles: the switch to the path, and each cycle's t.
+    seq = PhaseSequencer(period)
     if config.kind == "daemon":
         if phase[0] != int(Phase.APPROACH):
             raise LogError(f"{log.paths[0]}: the first cycle is in phase {Phase(int(phase[0])).name}, "
                            "not APPROACH: not a daemon run from its first cycle")
-        approach = approach_path(robot, path, SimpleNamespace(trajectory=SimpleNamespace(
-            approach_speed_mps=config.approach_speed_mps)), th2[0], th5[0])
+        approach = approach_path(robot, path, config.approach_speed_mps, th2[0], th5[0])
         logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
         if tuple(approach.config.start_m) != logged_start and all(map(math.isfinite, logged_start)):
             # The daemon plans the approach from the angles of the enable cycle before cycle 0
@@ -527,12 +526,14 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
             approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
             notes.append("approach start taken from the logged reference of cycle 0 (the motors moved between "
                          "the enable cycle the daemon planned from and cycle 0)")
-        switch = math.ceil(approach.duration_s / period)
+        seq.begin_approach(0, approach.duration_s)
         step.reset(JointTrajectory(robot, approach))
         logged_track = np.nonzero(phase == int(Phase.TRACK))[0]
-        if len(logged_track) and int(logged_track[0]) != switch:
-            notes.append(f"the log switches to tracking at cycle {int(logged_track[0])}, the re-run at {switch}: "
-                         "different approach (config or version)")
+        if len(logged_track) and int(logged_track[0]) != seq.track_start_cycle:
+            notes.append(f"the log switches to tracking at cycle {int(logged_track[0])}, the re-run at "
+                         f"{seq.track_start_cycle}: different approach (config or version)")
+    else:
+        seq.begin_tracking(0)
 
     out2, out5 = [math.nan] * n, [math.nan] * n
     sat = [0] * n
@@ -542,13 +543,13 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     k = 0
     try:
         for k in range(n):
-            if k == switch and switch:
-                step.trajectory = track_path          # filters keep their state (as the daemon)
             if is_moving[k]:
-                t = (k - switch) * period if k >= switch else k * period
-                out = compute(t, th2[k], th5[k])
+                out = compute(seq.t(k), th2[k], th5[k])
                 out2[k], out5[k], sat[k] = out.tau2, out.tau5, step.saturated
                 applied(logged2[k], logged5[k])
+            if seq.approach_over(k + 1):              # decided after the cycle, for the next (as the daemon)
+                seq.begin_tracking(k + 1)
+                step.trajectory = track_path          # filters keep their state (as the daemon)
             if progress is not None and k % report_every == 0:
                 progress(k / n)
     except (KinematicsError, ValueError, ZeroDivisionError) as exc:

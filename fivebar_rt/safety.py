@@ -1,9 +1,11 @@
 """Limits and watchdogs checked every cycle, and what each fault means.
 
 `Guard.check` runs after the control law and before the torques are sent; it
-returns the first fault it finds (or None) without allocating. The loop then
-runs the stop sequence: zero torque, quick stop, disable, each confirmed by
-the drives' statuswords, within `stop_timeout_cycles`. Each class of fault
+returns the first fault it finds (or None) without allocating. The drives'
+health comes from `hardware.Hardware.health()` in neutral words (no fieldbus
+here). The loop then runs the stop sequence: zero torque, quick stop,
+disable, each confirmed by the hardware's `power()`, within
+`stop_timeout_cycles`. Each class of fault
 ends the daemon with its own exit code so scripts and systemd can tell them
 apart.
 """
@@ -14,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 from .config import checked, positive
-from .fieldbus.cia402 import CiA402State
+from .hardware import Condition
 from .model.kinematics import singularity_measures
 
 
@@ -56,6 +58,11 @@ class Fault(enum.Enum):
         return self.value[1]
 
 
+# An axis's condition as a fault; OK with too many stale cycles is missing feedback.
+_FAULT_OF = {Condition.OK: Fault.TPDO_MISSING, Condition.FAULT: Fault.DRIVE_FAULT, Condition.EMERGENCY: Fault.EMCY,
+             Condition.REBOOTED: Fault.DRIVE_REBOOTED, Condition.HEARTBEAT_LOST: Fault.HEARTBEAT_LOST}
+
+
 @dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
     th2_limits_deg: tuple[float, float] = (40.0, 200.0)
@@ -90,31 +97,19 @@ class Guard:
         c = self.config
         self.following_limit = c.following_error_m if tracking else c.approach_following_error_m
 
-    def check_drives(self, feedback) -> Fault | None:
-        """The drives' and the bus's health: what matters even before motion."""
-        c = self.config
-        for axis in feedback.axes:
-            if axis.state == CiA402State.FAULT or axis.state == CiA402State.FAULT_REACTION_ACTIVE:
-                self.detail = f"node {axis.node_id}: statusword 0x{axis.statusword:04X} ({axis.state.name})"
-                return Fault.DRIVE_FAULT
-            if axis.emcy_code:
-                self.detail = (f"node {axis.node_id}: EMCY code 0x{axis.emcy_code:04X}, "
-                               f"error register 0x{axis.emcy_register:02X}")
-                return Fault.EMCY
-            if axis.booted_unexpectedly:
-                self.detail = f"node {axis.node_id} sent a boot-up frame while running"
-                return Fault.DRIVE_REBOOTED
-            if axis.heartbeat_lost:
-                self.detail = f"node {axis.node_id}: no heartbeat"
-                return Fault.HEARTBEAT_LOST
-            if axis.missed_streak >= c.tpdo_missing_cycles:
-                self.detail = f"node {axis.node_id}: no TPDO for {axis.missed_streak} cycles"
-                return Fault.TPDO_MISSING
+    def check_drives(self, health) -> Fault | None:
+        """The drives' and the bus's health (`Hardware.health()`): what matters even before motion."""
+        limit = self.config.tpdo_missing_cycles
+        for axis in health:
+            condition = axis.condition
+            if condition or axis.stale_cycles >= limit:
+                self.detail = axis.detail
+                return _FAULT_OF[condition]
         return None
 
-    def check(self, feedback, th2, th5, links, x_ref, y_ref, tau2, tau5, slow_streak) -> Fault | None:
+    def check(self, health, th2, th5, links, x_ref, y_ref, tau2, tau5, slow_streak) -> Fault | None:
         """Everything, while the robot moves under control."""
-        fault = self.check_drives(feedback)
+        fault = self.check_drives(health)
         if fault is not None:
             return fault
         c = self.config

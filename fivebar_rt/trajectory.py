@@ -122,6 +122,12 @@ def point_to_point(start, end, speed_mps: float) -> Path:
                            period_s=max(distance / speed_mps, 0.05)))
 
 
+def approach_path(robot: FiveBar, path: Path, speed_mps: float, th2: float, th5: float) -> Path:
+    """The minimum-jerk move from where the motors are to the path's start (the daemon's approach; replay re-derives it)."""
+    x, y, _, _ = robot.forward_kinematics(th2, th5)
+    return point_to_point((x, y), path.sample(0.0)[:2], speed_mps)
+
+
 class JointTrajectory:
     """Joint references of a path through the robot's inverse kinematics."""
 

@@ -24,7 +24,8 @@ import yaml
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, open_bus
-from fivebar_rt.loop import STOPPED_STATES, run
+from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
+from fivebar_rt.loop import run
 from fivebar_rt.model import FiveBar
 from fivebar_rt.ops.calibration import (Calibration, CalibrationError, calibrate, calibrated_axes, invalidate,
                                         read_calibration, write_calibration)

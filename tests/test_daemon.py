@@ -12,7 +12,8 @@ import pytest
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master
-from fivebar_rt.loop import STOPPED_STATES, Daemon, simulated_drives
+from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
+from fivebar_rt.loop import Daemon, simulated_drives
 from fivebar_rt.safety import Fault, FaultClass
 from support import daemon_config_copy, free_port, wait_port
 
@@ -46,8 +47,7 @@ def daemon_on_sim():
 
     yield make
     for bus, drives, master in made:
-        drives.start_thread()
-        master.shutdown()
+        assert master.shutdown() is None          # the service hook answers the shutdown frames on this thread
         drives.close()
         drives.bus.shutdown()
         bus.shutdown()
@@ -98,8 +98,8 @@ def test_each_injected_fault_ends_in_a_bounded_safe_stop(daemon_on_sim, name, in
     assert outcome.exit_code == int(daemon.fault.fault_class) != 0
     assert daemon.fault.name in outcome.reason
     assert "cycle" in at, (outcome.reason, daemon.messages)
-    assert daemon.stop_started_cycle - at["cycle"] <= detect_cycles
-    assert daemon.stop_done_cycle - daemon.stop_started_cycle <= CONFIG.safety.stop_timeout_cycles
+    assert daemon.seq.stop_started_cycle - at["cycle"] <= detect_cycles
+    assert daemon.stop_done_cycle - daemon.seq.stop_started_cycle <= CONFIG.safety.stop_timeout_cycles
     assert not daemon.stop_unconfirmed or fault in (Fault.HEARTBEAT_LOST, Fault.DRIVE_REBOOTED, Fault.TPDO_MISSING)
     assert any(m.startswith("fivebar-rt: stopping:") for m in daemon.messages)
 
@@ -278,7 +278,7 @@ def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
     outcome = daemon.run()
     assert daemon.fault is Fault.OVERRUN_STREAK, outcome.reason
     assert outcome.exit_code == FaultClass.TIMING == 13
-    assert daemon.stop_started_cycle - daemon.motion_start_cycle <= 5 + 2
+    assert daemon.seq.stop_started_cycle - daemon.seq.motion_start_cycle <= 5 + 2
     assert all(s in STOPPED_STATES for s in master.states())
 
 

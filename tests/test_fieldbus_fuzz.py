@@ -38,7 +38,7 @@ def setup():
     tx = open_bus({"interface": "virtual", "channel": channel})
     master = Master(mbus, PROFILE, AXES, 0.001)
     master.start()                           # running: boot-ups count as unexpected, heartbeats are watched
-    master.request_enable()
+    master.enable()
     yield master, tx
     master.shutdown(timeout_s=0.01)
     mbus.shutdown()

@@ -12,6 +12,7 @@ import time
 
 import pytest
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, FieldbusError, Master, load_profile, open_bus
 from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
@@ -78,8 +79,8 @@ class Rig:
         raise AssertionError(f"not reached within {max_cycles} cycles: {self.master.states()}")
 
     def enable(self):
-        self.master.request_enable()
-        return self.until(lambda fb: self.master.enabled(), 20)
+        self.master.enable()
+        return self.until(lambda fb: self.master.power() is Power.ENABLED, 20)
 
     def close(self):
         self.master.shutdown()
@@ -210,11 +211,11 @@ def test_tpdo_missing_streak(running):
     for n in range(1, 6):
         fb = rig.cycle()
         assert fb.axes[0].fresh and not fb.axes[1].fresh
-        assert fb.axes[1].missed_streak == n and fb.axes[0].missed_streak == 0
+        assert fb.axes[1].stale_cycles == n and fb.axes[0].stale_cycles == 0
         assert not fb.complete
     rig.sim.drop_tpdo(2)
     fb = rig.cycle()
-    assert fb.axes[1].fresh and fb.axes[1].missed_streak == 0
+    assert fb.axes[1].fresh and fb.axes[1].stale_cycles == 0
 
 
 def test_tpdo_dropped_every_third_cycle(running):
@@ -230,7 +231,7 @@ def test_tpdo_delay_inside_and_beyond_the_deadline(running):
     fbs = [rig.cycle() for _ in range(5)]
     assert all(fb.axes[0].fresh for fb in fbs)
     rig.sim.delay_tpdo(1, 5000)                 # beyond the period: never in time, replaced at the next SYNC
-    streaks = [rig.cycle().axes[0].missed_streak for _ in range(5)]
+    streaks = [rig.cycle().axes[0].stale_cycles for _ in range(5)]
     assert streaks == [1, 2, 3, 4, 5]
     assert rig.sim.drive(1).stats["tpdo_superseded"] >= 4
     rig.sim.delay_tpdo(1, 0)
@@ -261,8 +262,8 @@ def test_emcy_and_fault_then_fault_reset(running):
     rig.cycle(0.5, 0.5)
     rig.cycle()
     assert rig.sim.drive(2).active_units == 0 and rig.sim.drive(1).active_units != 0
-    # request_enable resets the fault (rising edge of bit 7) and walks back to Operation enabled
-    n = rig.until(lambda fb: rig.master.enabled(), 20)
+    # enable resets the fault (rising edge of bit 7) and walks back to Operation enabled
+    n = rig.until(lambda fb: rig.master.power() is Power.ENABLED, 20)
     assert n <= 14
     assert fb.emcy[-1].code == 0x0000                                  # "error reset" EMCY
 
@@ -307,15 +308,30 @@ def test_quick_stop_and_disable_reach_their_states(rig):
     rig.setup()
     rig.enable()
     rig.cycle(0.5, 0.5)
-    rig.master.request_quick_stop()
+    rig.master.quick_stop()
+    assert rig.master.power() is Power.ENABLED
     n = rig.until(lambda fb: all(s == CiA402State.QUICK_STOP_ACTIVE for s in rig.master.states()), 4)
-    assert n <= 3
+    assert n <= 3 and rig.master.power() is Power.QUICK_STOPPED
     assert rig.sim.drive(1).active_units == 0
     n = rig.until(lambda fb: all(s == CiA402State.SWITCH_ON_DISABLED for s in rig.master.states()), 8)
-    rig.enable()
-    rig.master.request_disable()
+    assert rig.master.power() is Power.DISABLED
+    rig.master.enable()
+    seen = []
+    rig.until(lambda fb: seen.append(rig.master.power()) or seen[-1] is Power.ENABLED, 20)
+    assert seen[0] is Power.DISABLED and Power.CHANGING in seen     # Switched on: neither enabled nor stopped
+    rig.master.disable()
     n = rig.until(lambda fb: all(s == CiA402State.SWITCH_ON_DISABLED for s in rig.master.states()), 4)
-    assert n <= 3
+    assert n <= 3 and rig.master.power() is Power.DISABLED
+
+
+def test_shutdown_on_a_bus_that_failed_reports_it_and_does_not_raise(rig):
+    rig.setup()
+    rig.enable()
+    rig.mbus.shutdown()                                 # the master's bus is gone (adapter unplugged)
+    problem = rig.master.shutdown()
+    assert problem.startswith("shutdown: the bus failed, the drives' disable is not confirmed: ")
+    assert not rig.master.running
+    assert rig.master.shutdown() is None                # idempotent: nothing left to do
 
 
 # --- malformed frames, boot and SDO errors -----------------------------------------------
@@ -329,7 +345,7 @@ def test_malformed_frames_are_counted_and_ignored(running):
     after = fb.counters()
     assert after["malformed"] - before["malformed"] == 1 + 3 + 1     # short TPDO, 3 garbage, error frame
     assert after["unknown"] - before["unknown"] == 2                  # 0x4FF and a 29-bit id
-    assert all(g.complete for g in good) and rig.master.enabled()
+    assert all(g.complete for g in good) and rig.master.power() is Power.ENABLED
     assert fb.axes[0].angle_rad == pytest.approx(rig.plant.th2, abs=2 * rig.profile.rad_per_count)
 
 

@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, Master, load_profile, open_bus
 
@@ -51,14 +52,14 @@ def test_master_and_simulated_drives_on_vcan():
         master.configure()
         master.start()
         sim.stop_thread()
-        master.request_enable()
+        master.enable()
         complete = 0
         for _ in range(200):
             t = time.monotonic_ns()
             master.send_sync()
             complete += master.collect(t + 600_000).complete
             master.command(0.1, 0.1)
-        assert master.enabled()
+        assert master.power() is Power.ENABLED
         assert complete >= 190
     finally:
         master.shutdown()

@@ -20,7 +20,7 @@ def healthy_feedback():
 
 def check(guard, th2=TH2, th5=TH5, ref_offset=0.0, tau=(0.1, 0.2), slow=0, feedback=None):
     links = ROBOT.link_state(th2, th5)
-    return guard.check(feedback or healthy_feedback(), th2, th5, links, links.px + ref_offset, links.py,
+    return guard.check((feedback or healthy_feedback()).axes, th2, th5, links, links.px + ref_offset, links.py,
                        tau[0], tau[1], slow)
 
 
@@ -64,11 +64,11 @@ def test_singularity_margin_and_bad_torque():
     (lambda a: setattr(a, "emcy_code", 0x2310), Fault.EMCY),
     (lambda a: setattr(a, "booted_unexpectedly", True), Fault.DRIVE_REBOOTED),
     (lambda a: setattr(a, "heartbeat_lost", True), Fault.HEARTBEAT_LOST),
-    (lambda a: setattr(a, "missed_streak", 3), Fault.TPDO_MISSING),
+    (lambda a: setattr(a, "stale_cycles", 3), Fault.TPDO_MISSING),
 ])
 def test_drive_and_bus_faults_name_the_node(spoil, fault):
     fb = healthy_feedback()
     spoil(fb.axes[1])
     guard = Guard(SafetyConfig(tpdo_missing_cycles=3))
-    assert guard.check_drives(fb) is fault
+    assert guard.check_drives(fb.axes) is fault
     assert guard.detail.startswith("node 2")

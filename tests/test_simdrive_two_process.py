@@ -15,6 +15,7 @@ import time
 import pytest
 import yaml
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from support import free_port, wait_port
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, Master, load_profile, open_bus
@@ -81,7 +82,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
         master.boot(5.0)
         master.configure()
         master.start()
-        master.request_enable()
+        master.enable()
         period_ns = int(period * 1e9)
         next_t = time.monotonic_ns()
         fresh = 0
@@ -93,7 +94,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
             fb = master.collect(next_t + int(0.6 * period_ns))
             fresh += fb.complete
             cycles += 1
-            if enabled_at is None and master.enabled():
+            if enabled_at is None and master.power() is Power.ENABLED:
                 enabled_at = k
                 th_first = fb.axes[0].angle_rad
             master.command(0.2, -0.2)

@@ -34,6 +34,9 @@ class CiA402State(enum.IntEnum):
 
 S = CiA402State
 
+#: No torque: what the daemon's stop sequence waits for (hardware.Power.DISABLED).
+STOPPED_STATES = frozenset({S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.NOT_READY_TO_SWITCH_ON, S.FAULT})
+
 #: Statusword mask/value per state (CiA 402, statusword bits 0-3, 5, 6).
 STATUSWORD_PATTERNS: tuple[tuple[int, int, CiA402State], ...] = (
     (0x004F, 0x0000, S.NOT_READY_TO_SWITCH_ON),   # xxxx xxxx x0xx 0000

@@ -12,7 +12,6 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from .cia402 import CiA402State, state_from_statusword
 
 # name -> (index, sub-index, struct code). Sizes follow from the struct code.
 OBJECTS: dict[str, tuple[int, int, str]] = {
@@ -39,6 +38,9 @@ TPDO_BASE = (0x180, 0x280, 0x380, 0x480)   # TPDO1..4
 RPDO_BASE = (0x200, 0x300, 0x400, 0x500)   # RPDO1..4
 SDO_TX_BASE = 0x580                        # server -> client
 SDO_RX_BASE = 0x600                        # client -> server
+# SDO command specifiers (CiA 301 byte 0): an expedited download of 4 bytes, and the server's confirmation.
+SDO_DOWNLOAD_EXPEDITED_4 = 0x23            # ccs 1, expedited, size indicated, 0 bytes unused
+SDO_DOWNLOAD_RESPONSE = 0x60               # scs 3
 HEARTBEAT_BASE = 0x700
 
 # NMT command specifiers (CiA 301 7.2.8.3.1) and heartbeat states.
@@ -96,11 +98,6 @@ class PdoLayout:
     @property
     def bits(self) -> int:
         return self.size * 8
-
-
-def decode_statusword(statusword: int) -> CiA402State:
-    """CiA 402 state of a statusword (mask/value table, via a 128-entry lookup)."""
-    return state_from_statusword(statusword)
 
 
 def decode_emcy(data) -> tuple[int, int, bytes]:

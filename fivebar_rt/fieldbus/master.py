@@ -12,7 +12,9 @@ Two phases, two ways of using the bus:
   `struct.Struct` layouts; nothing blocks longer than the caller's deadline,
   no SDO, and nothing per cycle is allocated that can be reused.
 
-Per cycle the loop calls `send_sync()`, `collect(deadline_ns)`, `command(t2, t5)`.
+Per cycle the loop calls `read(deadline_ns)` (= `send_sync()`, `collect(deadline_ns)`) and
+`write(t2, t5)` (= `command`): the master is the CANopen implementation of `hardware.Hardware`,
+and the CiA 402 states are translated to its neutral `Condition` and `Power` here.
 `collect` returns the same preallocated `Feedback` object every time.
 """
 from __future__ import annotations
@@ -24,15 +26,19 @@ from typing import Callable, NamedTuple, Sequence
 
 import can
 
+from ..hardware import Condition, Power
 from . import sdo_setup
-from .cia402 import CiA402State, Target, next_controlword, reached, state_from_statusword
+from .cia402 import STOPPED_STATES, CiA402State, Target, next_controlword, reached, state_from_statusword
 from .codec import (EMCY_BASE, EMCY_STRUCT, HB_BOOTUP, HB_OPERATIONAL, HB_STATES, HEARTBEAT_BASE, NMT_COB_ID,
-                    NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION, NMT_START, SDO_RX_BASE, SDO_TX_BASE,
-                    SYNC_COB_ID, TPDO_BASE, RPDO_BASE)
+                    NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION, NMT_START, SDO_DOWNLOAD_EXPEDITED_4,
+                    SDO_DOWNLOAD_RESPONSE, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID, TPDO_BASE, RPDO_BASE, emcy_text)
 from .errors import FieldbusError
 from .profile import AxisConfig, DriveProfile, load_eds
 
 _monotonic_ns = time.monotonic_ns
+_FAULT, _FAULT_REACTION, _ENABLED = CiA402State.FAULT, CiA402State.FAULT_REACTION_ACTIVE, CiA402State.OPERATION_ENABLED
+_OK, _DRIVE_FAULT, _EMERGENCY, _REBOOTED, _HEARTBEAT_LOST = (Condition.OK, Condition.FAULT, Condition.EMERGENCY,
+                                                             Condition.REBOOTED, Condition.HEARTBEAT_LOST)
 
 # dispatch kinds
 _K_TPDO, _K_EMCY, _K_HB, _K_NMT = 1, 2, 3, 4
@@ -52,7 +58,7 @@ class AxisFeedback:
     """One axis of a `Feedback`: SI units; counts only as `counts` for diagnosis."""
 
     __slots__ = ("node_id", "angle_rad", "velocity_rad_s", "torque_actual_nm", "counts", "statusword", "state",
-                 "fresh", "missed_streak", "late", "tpdo_count", "nmt_state", "last_heartbeat_ns",
+                 "fresh", "stale_cycles", "late", "tpdo_count", "nmt_state", "last_heartbeat_ns",
                  "heartbeat_lost", "booted_unexpectedly", "emcy_code", "emcy_register", "emcy_data", "emcy_count")
 
     def __init__(self, node_id: int):
@@ -64,7 +70,7 @@ class AxisFeedback:
         self.statusword = 0
         self.state = CiA402State.UNKNOWN
         self.fresh = False              # a TPDO of this cycle's SYNC arrived before the deadline
-        self.missed_streak = 0          # consecutive cycles without a fresh TPDO
+        self.stale_cycles = 0          # consecutive cycles without a fresh TPDO
         self.late = 0                   # TPDOs that arrived after their cycle's deadline
         self.tpdo_count = 0
         self.nmt_state = -1             # last heartbeat state (0x05 operational, 0x7F pre-op, 0x04 stopped)
@@ -76,9 +82,36 @@ class AxisFeedback:
         self.emcy_data = b""
         self.emcy_count = 0
 
+    # --- hardware.AxisHealth: the CiA 402 and CANopen facts in neutral words --------------
+    @property
+    def condition(self) -> Condition:
+        state = self.state
+        if state == _FAULT or state == _FAULT_REACTION:
+            return _DRIVE_FAULT
+        if self.emcy_code:
+            return _EMERGENCY
+        if self.booted_unexpectedly:
+            return _REBOOTED
+        if self.heartbeat_lost:
+            return _HEARTBEAT_LOST
+        return _OK
+
+    @property
+    def detail(self) -> str:
+        condition = self.condition
+        if condition == _DRIVE_FAULT:
+            return f"node {self.node_id}: statusword 0x{self.statusword:04X} ({self.state.name})"
+        if condition == _EMERGENCY:
+            return f"node {self.node_id}: EMCY code 0x{self.emcy_code:04X}, error register 0x{self.emcy_register:02X}"
+        if condition == _REBOOTED:
+            return f"node {self.node_id} sent a boot-up frame while running"
+        if condition == _HEARTBEAT_LOST:
+            return f"node {self.node_id}: no heartbeat"
+        return f"node {self.node_id}: no TPDO for {self.stale_cycles} cycles"
+
     def __repr__(self) -> str:
         return (f"AxisFeedback(node={self.node_id}, angle={self.angle_rad:.6f} rad, state={self.state.name}, "
-                f"fresh={self.fresh}, missed_streak={self.missed_streak})")
+                f"fresh={self.fresh}, stale_cycles={self.stale_cycles})")
 
 
 class Feedback:
@@ -96,7 +129,7 @@ class Feedback:
       29-bit identifiers).
     """
 
-    __slots__ = ("axes", "cycle", "complete", "emcy", "heartbeat_lost", "booted_unexpectedly", "rx_frames", "tpdo",
+    __slots__ = ("axes", "cycle", "complete", "emcy", "events", "heartbeat_lost", "booted_unexpectedly", "rx_frames", "tpdo",
                  "late", "duplicate", "emcy_frames", "emcy_overflow", "heartbeat_frames", "bootups", "nmt_frames",
                  "malformed", "unknown", "tx_errors", "discarded")
 
@@ -105,6 +138,7 @@ class Feedback:
         self.cycle = 0                  # SYNCs sent
         self.complete = False           # every axis fresh this cycle
         self.emcy: collections.deque[EmcyEvent] = collections.deque(maxlen=EMCY_QUEUE_LEN)  # the loop drains
+        self.events = self.emcy         # hardware.Feedback's name for it
         self.heartbeat_lost: set[int] = set()        # node ids, latched until clear_events()
         self.booted_unexpectedly: set[int] = set()   # node ids, latched until clear_events()
         self.rx_frames = 0
@@ -235,10 +269,6 @@ class Master:
     def target(self) -> Target:
         return self._target
 
-    @property
-    def object_dictionaries(self):
-        return self._od
-
     # --- set-up (blocking, canopen) -------------------------------------------------
     def _ensure_network(self):
         if self._network is None:
@@ -308,16 +338,8 @@ class Master:
         if self._running:
             raise FieldbusError("no SDO while running")
         i = self._index_of(node_id)
-        io = sdo_setup._Io(self._ensure_network()[node_id].sdo, self._od[i], node_id, "no answer")
+        io = sdo_setup.SdoIo(self._ensure_network()[node_id].sdo, self._od[i], node_id, "no answer")
         return io.read(index, subindex, "read")
-
-    def sdo_write(self, node_id: int, index: int, subindex: int, value: int) -> None:
-        """One typed SDO write during set-up; not allowed while running."""
-        if self._running:
-            raise FieldbusError("no SDO while running")
-        i = self._index_of(node_id)
-        io = sdo_setup._Io(self._ensure_network()[node_id].sdo, self._od[i], node_id, "no answer")
-        io.write(index, subindex, value, "write")
 
     def _index_of(self, node_id: int) -> int:
         for i, a in enumerate(self._axes):
@@ -339,7 +361,7 @@ class Master:
         now = _monotonic_ns()
         for ax in fb.axes:
             ax.last_heartbeat_ns = now   # grace period: one consumer timeout from now
-            ax.missed_streak = 0
+            ax.stale_cycles = 0
         self._target = Target.DISABLED
         self._last_cw = [0] * self._n
         self._hb_due = now
@@ -367,13 +389,6 @@ class Master:
             self._send_heartbeat(now)
         if self._service is not None:
             self._service()
-
-    def produce_heartbeat_if_due(self, now_ns: int) -> bool:
-        """The master's own heartbeat producer (send_sync calls it too)."""
-        if now_ns >= self._hb_due:
-            self._send_heartbeat(now_ns)
-            return True
-        return False
 
     def _send_heartbeat(self, now_ns: int) -> None:
         self._send(self._hb_msg)
@@ -414,9 +429,9 @@ class Master:
         running = self._running
         for a in axes:
             if a.fresh:
-                a.missed_streak = 0
+                a.stale_cycles = 0
             else:
-                a.missed_streak += 1
+                a.stale_cycles += 1
             if running and now - a.last_heartbeat_ns > self._hb_timeout_ns and not a.heartbeat_lost:
                 a.heartbeat_lost = True
                 fb.heartbeat_lost.add(a.node_id)
@@ -541,30 +556,67 @@ class Master:
             self._rpdo_pack_into(msg.data, 0, *values)
             self._send(msg)
 
-    def last_controlwords(self) -> tuple[int, ...]:
-        return tuple(self._last_cw)
-
-    def request_enable(self) -> None:
+    def enable(self) -> None:
         """Walk every drive to Operation enabled (fault reset included), one step per command()."""
         self._target = Target.ENABLED
 
-    def request_quick_stop(self) -> None:
+    def quick_stop(self) -> None:
         self._target = Target.QUICK_STOP
 
-    def request_disable(self) -> None:
+    def disable(self) -> None:
         self._target = Target.DISABLED
-
-    def enabled(self) -> bool:
-        for a in self._fb.axes:
-            if a.state != CiA402State.OPERATION_ENABLED:
-                return False
-        return True
 
     def states(self) -> tuple[CiA402State, ...]:
         return tuple(a.state for a in self._fb.axes)
 
-    def target_reached(self) -> bool:
-        return all(reached(self._target, a.state) for a in self._fb.axes)
+    # --- hardware.Hardware: the rest of the daemon's view ------------------------------
+    def read(self, deadline_ns: int) -> Feedback:
+        """SYNC, then both TPDOs of it or the deadline."""
+        self.send_sync()
+        return self.collect(deadline_ns)
+
+    write = command
+
+    def health(self) -> tuple[AxisFeedback, ...]:
+        return self._fb.axes
+
+    def power(self) -> Power:
+        enabled = stopped = quick = True
+        for a in self._fb.axes:
+            state = a.state
+            if state != _ENABLED:
+                enabled = False
+            if state not in STOPPED_STATES:
+                stopped = False
+                if state != CiA402State.QUICK_STOP_ACTIVE:
+                    quick = False
+        if enabled:
+            return Power.ENABLED
+        if stopped:
+            return Power.DISABLED
+        return Power.QUICK_STOPPED if quick else Power.CHANGING
+
+    def drain_events(self):
+        """Each queued EMCY frame as (code, text), in arrival order."""
+        queue = self._fb.emcy
+        while queue:
+            e = queue.popleft()
+            yield e.code, (f"node {e.node_id}: EMCY 0x{e.code:04X} ({emcy_text(e.code)}), "
+                           f"error register 0x{e.register:02X}, data {e.data.hex(' ')}")
+
+    def state_text(self) -> str:
+        return ", ".join(f"node {a.node_id}: {a.state.name}" for a in self._fb.axes)
+
+    def drive_status(self) -> list[dict]:
+        return [{"node_id": a.node_id, "state": a.state.name, "statusword": a.statusword} for a in self._fb.axes]
+
+    def traffic(self) -> dict[str, int]:
+        fb = self._fb
+        return {"tpdo": fb.tpdo, "late": fb.late, "malformed": fb.malformed, "unknown": fb.unknown}
+
+    def traffic_text(self) -> str:
+        fb = self._fb
+        return f"bus: {fb.tpdo} TPDOs, {fb.malformed} malformed and {fb.unknown} unknown frames ignored"
 
     def clear_events(self) -> None:
         """Forget latched heartbeat-lost / boot-up flags and queued EMCY events."""
@@ -579,10 +631,12 @@ class Master:
             a.last_heartbeat_ns = now
 
     # --- shutdown ---------------------------------------------------------------------
-    def shutdown(self, timeout_s: float = 0.1) -> None:
+    def shutdown(self, timeout_s: float = 0.1) -> str | None:
         """Torque 0 and disable (bounded by timeout_s), switch the drives' master
-        watch off (0x1016:01 = 0, best effort), NMT pre-operational. Idempotent;
-        never raises for bus trouble."""
+        watch off (0x1016:01 = 0, best effort), NMT pre-operational. Idempotent.
+        A bus that fails meanwhile does not raise (the caller is stopping): the
+        error is returned as one line, None when the bus took every frame."""
+        problem = None
         try:
             if self._running:
                 self._target = Target.DISABLED
@@ -601,19 +655,18 @@ class Master:
                                            data=bytes([NMT_ENTER_PRE_OPERATIONAL, a.node_id])))
                 if self._service is not None:
                     self._service()
-        except Exception:   # noqa: BLE001 - shutdown must not raise on a broken bus
-            pass
+        except can.CanError as exc:   # reading a broken bus (sends count tx_errors instead)
+            problem = f"shutdown: the bus failed, the drives' disable is not confirmed: {exc}"
         finally:
             self._running = False
-            try:
-                self._close_network()
-            except Exception:   # noqa: BLE001
-                pass
+            self._close_network()
+        return problem
 
     def _raw_sdo_download(self, node_id: int, index: int, subindex: int, value: int, timeout_s: float) -> bool:
         """Expedited 4-byte SDO download without canopen (used at shutdown only)."""
         req = can.Message(arbitration_id=SDO_RX_BASE + node_id, is_extended_id=False,
-                          data=bytes([0x23, index & 0xFF, index >> 8, subindex]) + value.to_bytes(4, "little"))
+                          data=bytes([SDO_DOWNLOAD_EXPEDITED_4, index & 0xFF, index >> 8, subindex])
+                          + value.to_bytes(4, "little"))
         self._send(req)
         end = _monotonic_ns() + int(timeout_s * 1e9)
         while _monotonic_ns() < end:
@@ -624,6 +677,6 @@ class Master:
                 continue
             if msg.arbitration_id == SDO_TX_BASE + node_id and len(msg.data) == 8 and \
                     msg.data[1] == index & 0xFF and msg.data[2] == index >> 8 and msg.data[3] == subindex:
-                return msg.data[0] == 0x60
+                return msg.data[0] == SDO_DOWNLOAD_RESPONSE
             self._handle(msg)
         return False

@@ -119,7 +119,7 @@ def _where(node_id: int, index: int, sub: int, what: str) -> str:
     return f"node {node_id}: 0x{index:04X}:{sub:02X} ({what})"
 
 
-class _Io:
+class SdoIo:
     """Typed SDO access through an SDO client with `upload`/`download` (canopen API)."""
 
     def __init__(self, client, od, node_id: int, timeout_text: str):
@@ -171,7 +171,7 @@ def _fmt(v) -> str:
 
 def execute(steps: list[Step], client, od, node_id: int, timeout_text: str = "no answer") -> int:
     """Run a plan on one drive; returns the number of SDO transfers made."""
-    io = _Io(client, od, node_id, timeout_text)
+    io = SdoIo(client, od, node_id, timeout_text)
     transfers = 0
     for step in steps:
         if isinstance(step, Write):

@@ -6,8 +6,10 @@ import sys
 from pathlib import Path
 
 from .config import CONFIG_DIR, ConfigError
+from .safety import FaultClass
 
-EXIT_USAGE = 2
+EXIT_USAGE = int(FaultClass.USAGE)
+EXIT_FAILED = 1       # the command ran and the answer is no: not reproduced, unreachable daemon, diverged
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -86,7 +88,7 @@ def add_simulate(sub) -> None:
 
 # --- replay --------------------------------------------------------------------------------
 def cmd_replay(args) -> int:
-    """Exit 0; 1 when --rerun does not reproduce the logged torques; 2 for bad input."""
+    """Exit 0; 1 (EXIT_FAILED) when --rerun does not reproduce the logged torques; 2 for bad input."""
     from .replay import (SUMMARY_FIELDS, load_log, plot_run, rerun, rerun_text, run_config, summarize,
                          summary_text, tracking_data, tracking_mask, what_if_columns, what_if_table, write_csv)
 
@@ -121,7 +123,7 @@ def cmd_replay(args) -> int:
         result = rerun(log, config, progress=_progress(f"re-run {config.controller}"))
         result.label = f"{config.controller} (re-run)"
         print(rerun_text(log, result, config))
-        code = 0 if result.first_difference(log) is None else 1
+        code = 0 if result.first_difference(log) is None else EXIT_FAILED
         results.append(result)
     if plans:
         for name, overrides in plans:
@@ -293,7 +295,7 @@ def _operator(fn):
             return fn(args)
         except OperatorError as exc:
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-            return 1
+            return EXIT_FAILED
     return command
 
 
@@ -377,24 +379,18 @@ def add_stop(sub) -> None:
 
 
 def cmd_calibrate(args) -> int:
-    import math
-
     from .daemon_config import load_daemon_config
     from .fieldbus import open_bus, override_bus
-    from .ops.calibration import CalibrationError, calibrate, write_calibration
-    from .ops.client import OperatorError, request, socket_candidates
+    from .ops.calibration import CalibrationError, calibrate_and_save, daemon_answering
+    from .safety import FaultClass
 
     config = load_daemon_config(args.config)
     if args.bus:
         config = config.replace(bus=override_bus(config.bus, args.bus))
-    if not args.sim:   # two masters on one bus: never
-        for path in socket_candidates(config.operator.socket, None):
-            try:
-                reply = request(path, "status", 0.5)
-            except OperatorError:
-                continue
-            raise UserError(f"a fivebar-rt daemon answers on {path} (pid {reply.get('pid')}, state "
-                            f"{reply.get('state')}): stop it first (`fivebar-rt stop`)")
+    if not args.sim:
+        problem = daemon_answering(config.operator.socket)
+        if problem:
+            raise UserError(problem)
     drives = None
     if args.sim:
         from .loop import simulated_drives
@@ -404,34 +400,15 @@ def cmd_calibrate(args) -> int:
         bus = open_bus(config.bus, config.source, "bus")
         source = str(dict(config.bus))
     try:
-        calibration = calibrate(config, bus, source=source, simulated=args.sim)
+        calibrate_and_save(config, bus, source=source, simulated=args.sim, output=args.output)
     except CalibrationError as exc:
         print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 5
+        return int(FaultClass.CALIBRATION)
     finally:
         if drives is not None:
             drives.close()
             drives.bus.shutdown()
         bus.shutdown()
-    ref2, ref5 = calibration.reference_posture_deg
-    print(f"reference posture th2 = {ref2:g}°, th5 = {ref5:g}° ({source})")
-    for name, a in (("motor 2", calibration.motor2), ("motor 5", calibration.motor5)):
-        print(f"  {name}: node {a.node_id}, {a.counts} counts -> zero_offset_rad {a.zero_offset_rad:.9f} "
-              f"({math.degrees(a.zero_offset_rad):.4f}°)")
-    output = args.output or (None if args.sim else config.operator.calibration_file)
-    if output is None:
-        print("not written: with --sim only to a file named by --output (a simulated calibration must not "
-              "replace the robot's)")
-        return 0
-    try:
-        write_calibration(output, calibration)
-    except CalibrationError as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 5
-    print(f"calibration written to {output} ({calibration.timestamp})")
-    if config.profile.position.absolute:
-        print(f"note: {config.profile.name} marks its encoders absolute: `run` uses the config's zero_offset_rad; "
-              "copy the offsets above there")
     return 0
 
 
@@ -497,10 +474,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except FieldbusError as exc:
         print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 3
+        return int(FaultClass.SETUP)
     except SimulationDiverged as exc:
         print(f"fivebar-rt: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
 

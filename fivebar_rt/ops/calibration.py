@@ -238,5 +238,42 @@ def calibrate(config, bus, *, source: str, simulated: bool, samples: int = 5, in
                        simulated=simulated, source=source)
 
 
-__all__ = ["AxisCalibration", "Calibration", "CalibrationError", "calibrate", "calibrated_axes", "check_positions",
-           "invalidate", "read_calibration", "read_counts", "write_calibration", "zero_offset"]
+def daemon_answering(socket_path) -> str | None:
+    """Why not to calibrate now, if a daemon answers on its socket (two masters on one bus: never)."""
+    from .client import OperatorError, request, socket_candidates
+
+    for path in socket_candidates(socket_path, None):
+        try:
+            reply = request(path, "status", 0.5)
+        except OperatorError:
+            continue
+        return (f"a fivebar-rt daemon answers on {path} (pid {reply.get('pid')}, state "
+                f"{reply.get('state')}): stop it first (`fivebar-rt stop`)")
+    return None
+
+
+def calibrate_and_save(config, bus, *, source: str, simulated: bool, output=None, say=print) -> Calibration:
+    """`calibrate`, say the offsets, write them where they belong: `output`, else (not simulated) the config's
+    operator.calibration_file. A simulated calibration is written only where `output` names."""
+    calibration = calibrate(config, bus, source=source, simulated=simulated)
+    ref2, ref5 = calibration.reference_posture_deg
+    say(f"reference posture th2 = {ref2:g}°, th5 = {ref5:g}° ({source})")
+    for name, a in (("motor 2", calibration.motor2), ("motor 5", calibration.motor5)):
+        say(f"  {name}: node {a.node_id}, {a.counts} counts -> zero_offset_rad {a.zero_offset_rad:.9f} "
+            f"({math.degrees(a.zero_offset_rad):.4f}°)")
+    output = output or (None if simulated else config.operator.calibration_file)
+    if output is None:
+        say("not written: with --sim only to a file named by --output (a simulated calibration must not "
+            "replace the robot's)")
+        return calibration
+    write_calibration(output, calibration)
+    say(f"calibration written to {output} ({calibration.timestamp})")
+    if config.profile.position.absolute:
+        say(f"note: {config.profile.name} marks its encoders absolute: `run` uses the config's zero_offset_rad; "
+            "copy the offsets above there")
+    return calibration
+
+
+__all__ = ["AxisCalibration", "Calibration", "CalibrationError", "calibrate", "calibrate_and_save", "calibrated_axes",
+           "check_positions", "daemon_answering", "invalidate", "read_calibration", "read_counts",
+           "write_calibration", "zero_offset"]

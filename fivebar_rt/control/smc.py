@@ -29,10 +29,9 @@ CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' uni
 
 
 @dataclass(frozen=True, kw_only=True)
-class SMCGains:
+class SlidingGains:
+    """What both sliding laws share: the surface, the ṡ filter and the options beyond the paper (0 = off)."""
     lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
-    k_nm: float = required(positive, "a positive switching gain (N·m)")
-    phi_radps: float = required(positive, "a positive boundary-layer width (rad/s)")
     sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
     disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
     payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
@@ -42,21 +41,20 @@ class SMCGains:
 
 
 @dataclass(frozen=True, kw_only=True)
-class FSMCGains:
-    lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
+class SMCGains(SlidingGains):
+    k_nm: float = required(positive, "a positive switching gain (N·m)")
+    phi_radps: float = required(positive, "a positive boundary-layer width (rad/s)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FSMCGains(SlidingGains):
     kf_nm: float = required(positive, "a positive fuzzy output gain (N·m)")
     s_range_radps: float = required(positive, "a positive normalisation range of s (rad/s)")
     sdot_range_radps2: float = required(positive, "a positive normalisation range of ṡ (rad/s²)")
-    sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
-    disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
-    payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
-    payload_max_kg: float = checked(2.0, positive, "a positive bound on the payload estimate (kg)")
-    approach_speed_radps: float = checked(0.0, non_negative, "a speed ≥ 0 (rad/s; 0 = the paper's surface)")
-    friction_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
 
 
 class _SlidingBase:
-    def __init__(self, robot: FiveBar, gains, dt: float):
+    def __init__(self, robot: FiveBar, gains: SlidingGains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
         self.mass_and_bias = robot.mass_and_bias_at
         self.lam, self.speed = gains.lambda_per_s, gains.approach_speed_radps

@@ -6,9 +6,10 @@ import sys
 from pathlib import Path
 
 from .config import CONFIG_DIR, ConfigError
-from .safety import FaultClass
 
-EXIT_USAGE = int(FaultClass.USAGE)
+# safety.FaultClass.USAGE; not imported here so that `status`, `stop` and `estop` start without the model
+# (tests/test_operator.py holds the two equal)
+EXIT_USAGE = 2
 EXIT_FAILED = 1       # the command ran and the answer is no: not reproduced, unreachable daemon, diverged
 
 
@@ -463,6 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from .fieldbus import FieldbusError
     from .log import LogError
+    from .safety import FaultClass
     from .simulate import SimulationDiverged
     from .trajectory import TrajectoryError
 

@@ -468,3 +468,8 @@ def test_daemon_pets_systemd_and_reports_its_state(tmp_path, short_dir, daemon_p
     pets = messages.count("WATCHDOG=1")
     assert pets >= 10                                  # every 100 cycles for ≈ 2 s of approach and tracking
     assert "STOPPING=1" in messages and messages.index("STOPPING=1") > ready
+
+
+def test_the_cli_usage_exit_code_is_the_fault_class_one():
+    from fivebar_rt import cli
+    assert cli.EXIT_USAGE == FaultClass.USAGE == 2

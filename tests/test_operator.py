@@ -797,3 +797,8 @@ def test_follow_into_a_closed_pipe_ends_quietly(short_dir):
                 viewer.kill()
     assert json.loads(first)["state"] == "track"
     assert viewer.returncode == 0 and err == ""
+
+
+def test_the_cli_usage_exit_code_is_the_fault_class_one():
+    from fivebar_rt import cli
+    assert cli.EXIT_USAGE == FaultClass.USAGE == 2

@@ -223,7 +223,8 @@ def test_client_errors_are_one_line(short_dir):
 def test_stop_and_estop_do_not_wait_behind_status_requests(short_dir):
     """Status replies are rate-limited (min_interval_s); priority commands are answered at once."""
     path = short_dir / "c.sock"
-    server = ControlServer(str(path), min_interval_s=0.5)
+    # A generous accept budget: on a loaded host 200 µs may not cover three accepts, and the order is tested here.
+    server = ControlServer(str(path), min_interval_s=0.5, accept_budget_s=5.0)
     order = []
 
     def handler(cmd, request, peer):

@@ -52,7 +52,8 @@ import canopen  # noqa: E402
 from fivebar_rt import rt  # noqa: E402
 from fivebar_rt.fieldbus import AxisConfig, Master, load_profile, open_bus  # noqa: E402
 from fivebar_rt.fieldbus.cia402 import CiA402State, Target, next_controlword, state_from_statusword  # noqa: E402
-from fivebar_rt.sim.drives import SimDriveSet, StandInPlant  # noqa: E402
+from fivebar_rt.sim.drives import SimDriveSet  # noqa: E402
+from fivebar_rt.sim.plant import StandInPlant  # noqa: E402
 
 PROFILE = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
 AXES = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))

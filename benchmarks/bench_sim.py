@@ -186,7 +186,7 @@ def main(argv=None):
         "(dt / median cycle): " + ", ".join(f"{n} {unshared[n]:.0f}×" for n in CONTROLLERS)
         + f" ({'met by all three' if min(unshared.values()) >= 100 else 'not met by all three'}); the loop's "
         "mean on this shared VM: " + ", ".join(f"{n} {mean[n]:.0f}×" for n in CONTROLLERS) + ". The compiled plant is `fivebar_rt.sim.compiled`: the "
-        "model's own pure-float functions (`model.kinematics`, `model.dynamics`, `sim.plant.rk4`) compiled by "
+        "model's own pure-float functions (`model.kinematics`, `model.dynamics`, `sim.integrator.rk4`) compiled by "
         "numba through `register_jitable`, one source for both plants; tests hold them equal to 1e-12 "
         "(tests/test_plant_compiled.py; bitwise equal on this machine). It is used whenever numba is "
         "installed (`pip install -e '.[fast]'`; the test extra pulls it); `Plant(..., compiled=False)` and "

@@ -29,7 +29,8 @@ from fivebar_rt.model import FiveBar
 from fivebar_rt.ops.calibration import (Calibration, CalibrationError, calibrate, calibrated_axes, invalidate,
                                         read_calibration, write_calibration)
 from fivebar_rt.safety import FaultClass
-from fivebar_rt.sim.drives import NMT_PRE_OPERATIONAL, SimDriveSet
+from fivebar_rt.sim.drives import SimDriveSet
+from fivebar_rt.sim.states import NMT_PRE_OPERATIONAL
 from fivebar_rt.sim.plant import Plant
 
 BASE = load_daemon_config(CONFIG_DIR / "fivebar.yaml")

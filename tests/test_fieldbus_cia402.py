@@ -8,7 +8,7 @@ import pytest
 
 from fivebar_rt.fieldbus import CiA402State as S
 from fivebar_rt.fieldbus import Target, next_controlword, state_from_statusword
-from fivebar_rt.sim import drives as simdrives
+from fivebar_rt.sim import states as simdrives
 
 # Statusword: state -> bits 6,5,3,2,1,0 as printed in the standard ("x" = don't care).
 #                                   b6 b5 b3 b2 b1 b0

@@ -14,7 +14,8 @@ import pytest
 
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, FieldbusError, Master, load_profile, open_bus
-from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
+from fivebar_rt.sim.drives import SimDriveSet
+from fivebar_rt.sim.plant import StandInPlant
 
 PROFILE = os.environ.get("FIVEBAR_PROFILE", str(REPO_ROOT / "drivers/delta_asda/profile.yaml"))
 AXES = (AxisConfig(node_id=1, direction=1, zero_offset_rad=math.radians(100)),

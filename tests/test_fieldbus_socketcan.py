@@ -37,7 +37,8 @@ pytestmark = pytest.mark.skipif(_reason is not None, reason=_reason or "")
 
 
 def test_master_and_simulated_drives_on_vcan():
-    from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
+    from fivebar_rt.sim.drives import SimDriveSet
+    from fivebar_rt.sim.plant import StandInPlant
 
     profile = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
     axes = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))

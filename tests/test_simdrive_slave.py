@@ -12,7 +12,8 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, load_profile, open_bus
-from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
+from fivebar_rt.sim.drives import SimDriveSet
+from fivebar_rt.sim.plant import StandInPlant
 
 PROFILE = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
 AXES = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))

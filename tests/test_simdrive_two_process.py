@@ -24,7 +24,7 @@ pytest.importorskip("can_remote")
 CHILD = """
 import sys, types
 from fivebar_rt.sim import simdrive
-from fivebar_rt.sim.drives import StandInPlant
+from fivebar_rt.sim.plant import StandInPlant
 plant = types.ModuleType("fivebar_rt.sim.plant")
 plant.make_plant = lambda path: StandInPlant(dt=0.01)
 sys.modules["fivebar_rt.sim.plant"] = plant

@@ -2,7 +2,7 @@
 
 Nothing here restates the physics: `register_jitable` lets compiled code call
 the pure-float functions of `model.kinematics`, `model.dynamics` and
-`sim.plant` as they are, so there is one source of the dynamics and the
+`sim.integrator` as they are, so there is one source of the dynamics and the
 compiled plant agrees with the pure one to rounding (tests hold it to 1e-12).
 Only `Plant` imports this module (numba is the optional `fast` extra; the
 daemon's control path never imports it).
@@ -27,7 +27,7 @@ from numba import types
 from numba.extending import overload, register_jitable
 
 from ..model import FiveBar, dynamics, kinematics
-from . import plant
+from . import integrator
 
 
 @overload(tuple.__new__)
@@ -44,11 +44,11 @@ def _tuple_new(cls, values):
 
 
 for _fn in (kinematics.link_state,
-            dynamics.mass_and_bias, dynamics.accelerations, plant.motor_accelerations, plant.rk4):
+            dynamics.mass_and_bias, dynamics.accelerations, integrator.motor_accelerations, integrator.rk4):
     register_jitable(_fn)
 
 
-def pack(robot: FiveBar, forces: plant.Forces, h: float, substeps: int, counts_per_rad: float) -> np.ndarray:
+def pack(robot: FiveBar, forces: integrator.Forces, h: float, substeps: int, counts_per_rad: float) -> np.ndarray:
     """The float array `rk4_packed` reads: geometry, inertia, forces in field order, then the
     assembly mode, the RK4 step h (s), the sub-steps per call and the encoder's counts per radian."""
     return np.array([*robot.geometry, *robot.inertia, *forces, robot.assembly, h, substeps, counts_per_rad],
@@ -56,22 +56,22 @@ def pack(robot: FiveBar, forces: plant.Forces, h: float, substeps: int, counts_p
 
 
 def _rk4_packed(p, q2, q5, v2, v5, time, t2, t5):
-    """`plant.rk4`, then the encoder angles of the new state as `Plant.encoder_angles` quantises them
+    """`integrator.rk4`, then the encoder angles of the new state as `Plant.encoder_angles` quantises them
     (numba's round() is Python's, half to even)."""
     g = kinematics.Geometry(p[0], p[1], p[2], p[3], p[4])
     k = dynamics.Inertia(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16])
-    f = plant.Forces(p[17], p[18], p[19], p[20], p[21])
-    q2, q5, v2, v5, time = plant.rk4(g, k, int(p[22]), f, q2, q5, v2, v5, time, t2, t5, p[23], int(p[24]))
+    f = integrator.Forces(p[17], p[18], p[19], p[20], p[21])
+    q2, q5, v2, v5, time = integrator.rk4(g, k, int(p[22]), f, q2, q5, v2, v5, time, t2, t5, p[23], int(p[24]))
     counts = p[25]
     return q2, q5, v2, v5, time, round(q2 * counts) / counts, round(q5 * counts) / counts
 
 
 def _model_digest() -> str:
-    sources = (kinematics.__file__, dynamics.__file__, plant.__file__, __file__)
+    sources = (kinematics.__file__, dynamics.__file__, integrator.__file__, __file__)
     return hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()[:16]
 
 
-assert tuple(len(t._fields) for t in (kinematics.Geometry, dynamics.Inertia, plant.Forces)) == (5, 12, 5), \
+assert tuple(len(t._fields) for t in (kinematics.Geometry, dynamics.Inertia, integrator.Forces)) == (5, 12, 5), \
     "the fields changed: update pack and _rk4_packed"
 _rk4_packed.__qualname__ = f"_rk4_packed_{_model_digest()}"
 # Compiled (or loaded from the cache) now, at import, not in the first step of a run.

@@ -16,11 +16,10 @@ import importlib.util
 import math
 import warnings
 from dataclasses import dataclass
-from typing import NamedTuple
 
 from ..config import checked, non_negative, positive
 from ..model import FiveBar
-from ..model import dynamics, kinematics
+from .integrator import Forces, rk4
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -34,49 +33,6 @@ class PlantConfig:
     disturbance_nm: float = checked(0.0, non_negative, "a disturbance amplitude ≥ 0 (N·m)")
     disturbance_hz: float = checked(1.0, positive, "a positive disturbance frequency (Hz)")
     max_substep_s: float = checked(0.001, positive, "a positive integration step (s)")
-
-
-class Forces(NamedTuple):
-    """Motor torques the controllers' model does not know: friction and a disturbance."""
-    viscous_nms: float
-    coulomb_nm: float
-    coulomb_smoothing_radps: float
-    disturbance_nm: float
-    disturbance_radps: float     # 2π·frequency
-
-
-def motor_accelerations(g, k, assembly, f: Forces, th2, th5, w2, w5, t2, t5, time):
-    """(a2, a5) of the plant under the motor torques (t2, t5) at `time` (s)."""
-    if f.viscous_nms or f.coulomb_nm:
-        eps = f.coulomb_smoothing_radps
-        t2 -= f.viscous_nms * w2 + f.coulomb_nm * math.tanh(w2 / eps)
-        t5 -= f.viscous_nms * w5 + f.coulomb_nm * math.tanh(w5 / eps)
-    if f.disturbance_nm:
-        d = f.disturbance_nm * math.sin(f.disturbance_radps * time)
-        t2, t5 = t2 + d, t5 - d
-    ls = kinematics.link_state(g, th2, th5, assembly)
-    return dynamics.accelerations(*dynamics.mass_and_bias(g, k, ls, w2, w5), t2, t5)
-
-
-def rk4(g, k, assembly, f: Forces, q2, q5, v2, v5, time, t2, t5, h, substeps):
-    """(q2, q5, v2, v5, time) after `substeps` RK4 steps of h seconds with the torques held.
-
-    Pure floats: `fivebar_rt.sim.compiled` compiles this same source with numba."""
-    for _ in range(substeps):
-        a2, a5 = motor_accelerations(g, k, assembly, f, q2, q5, v2, v5, t2, t5, time)
-        b2, b5 = motor_accelerations(g, k, assembly, f, q2 + 0.5 * h * v2, q5 + 0.5 * h * v5,
-                                     v2 + 0.5 * h * a2, v5 + 0.5 * h * a5, t2, t5, time + 0.5 * h)
-        c2, c5 = motor_accelerations(g, k, assembly, f, q2 + 0.5 * h * (v2 + 0.5 * h * a2),
-                                     q5 + 0.5 * h * (v5 + 0.5 * h * a5),
-                                     v2 + 0.5 * h * b2, v5 + 0.5 * h * b5, t2, t5, time + 0.5 * h)
-        d2, d5 = motor_accelerations(g, k, assembly, f, q2 + h * (v2 + 0.5 * h * b2), q5 + h * (v5 + 0.5 * h * b5),
-                                     v2 + h * c2, v5 + h * c5, t2, t5, time + h)
-        q2 += h * (v2 + h * (a2 + b2 + c2) / 6.0)
-        q5 += h * (v5 + h * (a5 + b5 + c5) / 6.0)
-        v2 += h * (a2 + 2.0 * b2 + 2.0 * c2 + d2) / 6.0
-        v5 += h * (a5 + 2.0 * b5 + 2.0 * c5 + d5) / 6.0
-        time += h
-    return q2, q5, v2, v5, time
 
 
 @functools.cache
@@ -174,3 +130,28 @@ def make_plant(config_path, plant: PlantConfig | None = None) -> Plant:
     motors = robot.motors
     return Plant(FiveBar(robot.robot), plant, 1.0 / rate_hz, motors.peak_torque_nm, motors.encoder_counts_per_rev,
                  zero2, zero5)
+
+
+class StandInPlant:
+    """Two independent rigid axes with inertia (kg·m²), semi-implicit Euler.
+
+    Same attributes and `step` as `Plant`; used by tests,
+    benchmarks and the `simdrive` fallback when no plant is provided.
+    """
+
+    def __init__(self, dt: float = 0.001, th2: float = math.radians(100), th5: float = math.radians(80),
+                 j2: float = 11.7e-3, j5: float = 12.0e-3):
+        self.dt = dt
+        self.th2, self.th5 = th2, th5
+        self.w2 = self.w5 = 0.0
+        self.tau2 = self.tau5 = 0.0
+        self.j2, self.j5 = j2, j5
+        self.steps = 0
+
+    def step(self, t2_nm: float, t5_nm: float) -> None:
+        self.tau2, self.tau5 = t2_nm, t5_nm
+        self.w2 += t2_nm / self.j2 * self.dt
+        self.w5 += t5_nm / self.j5 * self.dt
+        self.th2 += self.w2 * self.dt
+        self.th5 += self.w5 * self.dt
+        self.steps += 1

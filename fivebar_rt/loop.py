@@ -31,7 +31,7 @@ from .fieldbus import CiA402State, FieldbusError, Master, emcy_text, open_bus
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
 from .model import FiveBar
 from .ops.protocol import encode_reply
-from .rt import DeadlineClock, TimingStats, apply_realtime, gc_frozen
+from .rt import DeadlineClock, OwnSlowness, TimingStats, apply_realtime, gc_frozen
 from .safety import Fault, FaultClass, Guard
 from .trajectory import JointTrajectory, Path, TrajectoryError, check_workspace, joint_trajectory, point_to_point
 
@@ -99,6 +99,7 @@ class Daemon:
         self.approach_cycles = 0
         self.stop_started_cycle = self.stop_done_cycle = None
         self.slow_streak = 0                     # consecutive slow cycles of our own making (safety.overrun_streak)
+        self.own_slowness = OwnSlowness(round(self.period_s * 1e9))
         self.error_sq_sum, self.error_max, self.error_n = 0.0, 0.0, 0
         self.tau2 = self.tau5 = 0.0              # last commanded torques (for `status`)
         # systemd: WATCHDOG=1 every 100 cycles (at most a quarter of WatchdogSec) while cycles are on time.
@@ -193,12 +194,10 @@ class Daemon:
 
         overrun = self.stats.record(wake_late_ns, read_ns - woke_ns, computed_ns - read_ns,
                                     done_ns - self.clock.deadline_ns)
-        # Consecutive slow cycles that also burned half a period of this thread's CPU mean the loop
-        # cannot keep its deadline. Late wakes, and slow cycles spent off the CPU (the VM host or
-        # another task preempting us), are counted but not faulted: the drives' heartbeat and our
-        # TPDO checks catch a loop that stalls.
-        own_work = time.thread_time_ns() - woke_cpu_ns > self.clock.period_ns // 2
-        self.slow_streak = self.slow_streak + 1 if overrun == "slow_cycle" and own_work else 0
+        # Slow cycles of our own making (rt.OwnSlowness: half a period of this thread's CPU, sustained
+        # over a window) mean the loop cannot keep its deadline. Late wakes and host pauses are counted
+        # but not faulted: the drives' heartbeat and our TPDO checks catch a loop that stalls.
+        self.slow_streak = self.own_slowness.update(overrun == "slow_cycle", time.thread_time_ns() - woke_cpu_ns)
         if self.log is not None and self.motion_start_cycle is not None:   # one record to the logger
             handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
@@ -403,8 +402,9 @@ class Daemon:
         return Outcome(0, self.stop_request or "stopped")
 
     @property
-    def tracking_rms_mm(self) -> float:
-        return math.sqrt(self.error_sq_sum / self.error_n) * 1e3 if self.error_n else math.nan
+    def tracking_rms_mm(self) -> float | None:
+        """None before the first tracked cycle (no samples: no number, not nan)."""
+        return math.sqrt(self.error_sq_sum / self.error_n) * 1e3 if self.error_n else None
 
     @property
     def tracked_s(self) -> float:
@@ -422,9 +422,13 @@ class Daemon:
             "timing (µs)    median     p99   p99.9     max",
         ]
         for metric in ("wake_late", "wait", "compute", "total") + (("log",) if self.log is not None else ()):
+            if not s["cycles"]:
+                lines.append("  no cycles timed yet")
+                break
             lines.append(f"  {metric:<10} {us(metric, 'median'):8.1f}{us(metric, 'p99'):8.1f}"
                          f"{us(metric, 'p999'):8.1f}{us(metric, 'max'):8.1f}")
-        lines.append(f"tracking error: RMS {rms:.4f} mm, max {self.error_max * 1e3:.4f} mm")
+        lines.append("tracking error: no tracking yet" if rms is None else
+                     f"tracking error: RMS {rms:.4f} mm, max {self.error_max * 1e3:.4f} mm")
         fb = self.master.feedback
         lines.append(f"bus: {fb.tpdo} TPDOs, {fb.malformed} malformed and {fb.unknown} unknown frames ignored")
         if self.log is not None:
@@ -636,6 +640,6 @@ def simulated_drives(config: DaemonConfig, plant, period_s: float):
     axes, motors = (config.axes.motor2, config.axes.motor5), config.robot.motors
     physics = Plant(FiveBar(config.robot.robot), plant or config.sim.plant, period_s, motors.peak_torque_nm,
                     motors.encoder_counts_per_rev, axes[0].zero_offset_rad, axes[1].zero_offset_rad)
-    drives = SimDriveSet(drive_bus, config.profile, config.profile.eds_path, axes, physics)
+    drives = SimDriveSet(drive_bus, config.profile, config.profile.eds_path, axes, physics, clock="sync")
     drives.start_thread()      # answers SDOs while the master's set-up blocks
     return bus, drives

@@ -394,6 +394,47 @@ class TimingStats:
         return result
 
 
+class OwnSlowness:
+    """Which slow cycles are the loop's own doing: the count behind the overrun-streak fault.
+
+    A slow cycle (`TimingStats.record`) is the code's when the loop thread
+    used more than half a period of CPU in it. Thread CPU time already leaves
+    out the time the guest kernel ran other tasks (run-queue delay), but on a
+    VM it includes the hypervisor's steal and a vCPU slowed by its host, and
+    the kernel shows steal only in 10 ms ticks (/proc/stat), too coarse for
+    a 1 ms cycle: over a run with hundreds of slow cycles it moved a few
+    ticks, and reading /proc costs tens of µs (`benchmarks/bench_rt_attribution.py`).
+    So the judgement is over a window instead: slow cycles of our own making
+    are a fault only while they are at least half of the last `window`
+    cycles. A host pause is a burst of a few such cycles among hundreds of
+    fine ones; code that is too slow makes nearly every cycle slow and fills
+    the window within `window / 2` cycles.
+
+    `update()` (once per cycle, a few integer operations, no allocation)
+    returns the current streak of consecutive own slow cycles while the
+    window is that full, else 0.
+    """
+
+    def __init__(self, period_ns: int, window: int = 100):
+        if window <= 0:
+            raise ValueError(f"window must be positive, got {window}")
+        self.cpu_limit_ns = period_ns // 2
+        self.window = window
+        self.in_window = 0           # own slow cycles among the last `window`
+        self.streak = 0              # consecutive own slow cycles
+        self._ring = bytearray(window)
+        self._i = 0
+
+    def update(self, slow: bool, cpu_ns: int) -> int:
+        own = 1 if slow and cpu_ns > self.cpu_limit_ns else 0
+        i = self._i
+        self.in_window += own - self._ring[i]
+        self._ring[i] = own
+        self._i = i + 1 if i + 1 < self.window else 0
+        self.streak = self.streak + 1 if own else 0
+        return self.streak if 2 * self.in_window >= self.window else 0
+
+
 @dataclasses.dataclass(frozen=True)
 class WakeLateness:
     """Wake lateness of a bare DeadlineClock loop (see `measure_wake_lateness`)."""

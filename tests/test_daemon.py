@@ -152,16 +152,13 @@ def _start(*args):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_stops_the_daemon_safely_with_exit_0(tmp_path, sig):
     config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"))
-    proc = _start("run", "--sim", "--config", str(config))
-    lines = []
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        line = proc.stderr.readline()
-        lines.append(line)
-        if "tracking" in line or not line:
-            break
-    assert any("tracking" in line for line in lines), lines
-    time.sleep(0.3)
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--sim", "--config", str(config), "--socket", sock)
+    try:
+        _wait_for_status(sock, "track", timeout_s=60, tracked_s=0.3)   # its own tracked time, not ours
+    except AssertionError:
+        proc.kill()
+        raise AssertionError(proc.communicate(timeout=20))
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -251,20 +248,39 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
                 proc.wait(5)
 
 
+def _wait_for_status(sock: str, state: str, timeout_s: float = 30.0, tracked_s: float = 0.0) -> dict:
+    """Poll the operator socket until the daemon reports `state` (and at least `tracked_s` tracked); bounded."""
+    from fivebar_rt.ops.client import OperatorError, request
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            status = request(sock, "status")
+            if status.get("state") == state and (status.get("tracking") or {}).get("tracked_s", 0.0) >= tracked_s:
+                return status
+        except (OperatorError, OSError):
+            pass
+        time.sleep(0.02)
+    raise AssertionError(f"{sock}: never reported state {state!r} (tracked ≥ {tracked_s} s) within {timeout_s} s")
+
+
 def test_sigterm_during_setup_never_enables_the_drives(tmp_path):
     """A drive that never answers keeps the daemon in boot; SIGTERM then ends it with exit 0, nothing enabled."""
-    proc = _start("run", "--bus", f"virtual:silent-{os.getpid()}", "--socket", str(tmp_path / "s.sock"))
-    time.sleep(1.5)   # inside the 3 s boot timeout
+    # A boot timeout well beyond a host stall: the signal lands in set-up (which ends at the timeout).
+    config = daemon_config_copy(tmp_path, ("boot_timeout_s: 3.0", "boot_timeout_s: 8.0"))
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--config", str(config), "--bus", f"virtual:silent-{os.getpid()}", "--socket", sock)
+    _wait_for_status(sock, "setup")    # the set-up handlers are in place before the socket answers
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, out + err
     assert "stop during set-up (signal SIGTERM): drives not enabled" in out + err
     assert "Traceback" not in err
 
 
 def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
-    """Each cycle burns 1.2 ms of this thread's CPU: five such cycles in a row stop the robot (exit 13).
-    Host pauses, by contrast, are counted but not faulted (they do not use our CPU)."""
+    """Each cycle burns 1.2 ms of this thread's CPU: the loop's own code is too slow, the robot stops (exit 13)
+    within half the judging window. Host pauses, by contrast, are counted but not faulted."""
     daemon, drives, master = daemon_on_sim(duration_s=3.0, overrun_streak=5)
     compute = daemon.step.compute
 
@@ -278,7 +294,8 @@ def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
     outcome = daemon.run()
     assert daemon.fault is Fault.OVERRUN_STREAK, outcome.reason
     assert outcome.exit_code == FaultClass.TIMING == 13
-    assert daemon.stop_started_cycle - daemon.motion_start_cycle <= 5 + 2
+    # judged over a window (rt.OwnSlowness): half of it slow by our own CPU, then the streak counts
+    assert daemon.stop_started_cycle - daemon.motion_start_cycle <= daemon.own_slowness.window // 2 + 2
     assert all(s in STOPPED_STATES for s in master.states())
 
 
@@ -309,3 +326,28 @@ def test_the_log_section_of_the_config_reaches_the_writer(tmp_path):
         assert 0.49 <= span[-1] - span[0] < 0.5
     assert logged.salvage.cycle_gaps == 0 and len(logged) == logged["cycle"][-1] + 1
     assert "/fivebar/scene" not in (tmp_path / "run.mcap").read_bytes().decode("latin-1")
+
+
+def test_host_stalls_of_the_whole_process_are_late_wakes_not_drive_faults(tmp_path):
+    """SIGSTOP the `run --sim` process for 150 ms, three times while it tracks, with the shipped
+    config: the in-process drives run on simulated time and the master does not count its own stall
+    against their heartbeats, so the run ends at its duration with exit 0 and the stalls counted."""
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--sim", "--duration", "6", "--socket", sock)
+    try:
+        _wait_for_status(sock, "track", timeout_s=60)
+        for _ in range(3):
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.15)
+            proc.send_signal(signal.SIGCONT)
+            time.sleep(0.3)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, out + err
+    assert "stopped: duration reached (exit code 0)" in out
+    missed = int(out.split("missed deadlines: ")[1].split()[0])
+    assert missed >= 3 * 100, out       # each 150 ms stall skips ~150 deadlines of 1 ms
+    assert float(out.split("tracking error: RMS ")[1].split(" mm")[0]) <= 0.2

@@ -98,7 +98,7 @@ class Feedback:
 
     __slots__ = ("axes", "cycle", "complete", "emcy", "heartbeat_lost", "booted_unexpectedly", "rx_frames", "tpdo",
                  "late", "duplicate", "emcy_frames", "emcy_overflow", "heartbeat_frames", "bootups", "nmt_frames",
-                 "malformed", "unknown", "tx_errors", "discarded")
+                 "malformed", "unknown", "tx_errors", "discarded", "own_stall_ns")
 
     def __init__(self, node_ids: Sequence[int]):
         self.axes = tuple(AxisFeedback(n) for n in node_ids)
@@ -120,6 +120,8 @@ class Feedback:
         self.unknown = 0
         self.tx_errors = 0              # bus.send raised (e.g. transmit queue full)
         self.discarded = 0              # frames dropped unread at start()
+        self.own_stall_ns = 0           # time the master itself did not run (cycles > 2 periods), not held
+                                        # against the drives' heartbeats
 
     def counters(self) -> dict[str, int]:
         """A snapshot of the counters (allocates: not for the hot path)."""
@@ -203,6 +205,7 @@ class Master:
         self._hb_period_ns = hb_ms * 1_000_000
         self._hb_due = 0
         self._hb_timeout_ns = profile.heartbeat.master_consumer_ms * 1_000_000
+        self._last_collect_ns = 0
 
         self._table: dict[int, tuple[int, int]] = {NMT_COB_ID: (_K_NMT, -1)}
         for i, a in enumerate(axes):
@@ -337,6 +340,7 @@ class Master:
         for a in self._axes:
             self._send(can.Message(arbitration_id=NMT_COB_ID, is_extended_id=False, data=bytes([NMT_START, a.node_id])))
         now = _monotonic_ns()
+        self._last_collect_ns = now
         for ax in fb.axes:
             ax.last_heartbeat_ns = now   # grace period: one consumer timeout from now
             ax.missed_streak = 0
@@ -412,6 +416,15 @@ class Master:
         fb.complete = need == 0
         now = _monotonic_ns()
         running = self._running
+        # A cycle longer than two periods is the master's own stall (the host paused this process);
+        # the heartbeat consumer counts only the time the master ran, so it moves the drives' last
+        # heartbeats forward by the time lost (never past now).
+        lost = now - self._last_collect_ns - self._period_ns
+        self._last_collect_ns = now
+        if lost > self._period_ns:
+            fb.own_stall_ns += lost
+            for a in axes:
+                a.last_heartbeat_ns = min(a.last_heartbeat_ns + lost, now)
         for a in axes:
             if a.fresh:
                 a.missed_streak = 0

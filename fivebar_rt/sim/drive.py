@@ -10,7 +10,8 @@ frames (handed over by its SimDriveSet) the drive implements:
   in 0x6502, a COB-ID change of a valid PDO, PDO mapping rules;
 - heartbeat producer (0x1017) and consumer (0x1016): on a consumer timeout
   EMCY 0x8130 (heartbeat error), error register bit 4, and the fault
-  reaction (Fault reaction active -> Fault, torque off);
+  reaction (Fault reaction active -> Fault, torque off); every timer runs on
+  the set's clock (`SimDriveSet.now_ns`: wall or simulated time);
 - SYNC -> TPDO (operational, PDO valid and mapped, every n-th SYNC for
   transmission type n), RPDO -> applied at the next SYNC (synchronous
   transmission types; one period of transport delay, DESIGN §4);
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import collections
 import struct
-import time
 from typing import TYPE_CHECKING
 
 from fivebar_rt.fieldbus.cia402 import CiA402State as S
@@ -149,7 +149,7 @@ class SimDrive(SdoServer):
             self._compile(pdo)
         self._rebuild_rpdo_table()
         self._configure_consumers()
-        self.hb_next_ns = time.monotonic_ns()
+        self.hb_next_ns = self.owner.now_ns()
 
     def _rebuild_rpdo_table(self) -> None:
         self._rpdo_by_cob = {p.cob_id: p for p in self.rpdos if p.valid and p.struct is not None}
@@ -271,7 +271,7 @@ class SimDrive(SdoServer):
         elif key == (0x6060, 0):
             self.values[(0x6061, 0)] = value               # mode changes at once
         elif key == (0x1017, 0):
-            self.hb_next_ns = time.monotonic_ns()          # produce now, then every period
+            self.hb_next_ns = self.owner.now_ns()          # produce now, then every period
         elif index == 0x1016:
             nodes = [(v >> 16) & 0x7F for s, v in ((s, self.values.get((0x1016, s), 0))
                                                     for s in range(1, self.values.get((0x1016, 0), 0) + 1))
@@ -315,7 +315,7 @@ class SimDrive(SdoServer):
         self.owner._emcy(self, code, register | 0x01)
         if self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
             self._set_state(S.FAULT_REACTION_ACTIVE)
-            self.fault_since_ns = time.monotonic_ns()
+            self.fault_since_ns = self.owner.now_ns()
 
     def torque_for_step_nm(self) -> float:
         units = self.active_units if self.state == S.OPERATION_ENABLED else 0

@@ -10,6 +10,17 @@ previous SYNC (zero for an axis not in Operation enabled), samples positions
 activates the torques received since the previous SYNC. The plant therefore
 advances one `dt` per SYNC: simulated time is SYNC count × dt.
 
+Clock (`clock=`): the drives' timers (heartbeat producer and consumer, fault
+reaction, delayed TPDOs) run on one clock. "wall" is time.monotonic_ns, as on
+a real drive: the `simdrive` process, whose master may stall while it runs
+on. "sync" is simulated time, for drives in the master's own process (`run
+--sim`): SYNC count × dt, plus the wall time since the last SYNC capped at one
+dt (so sub-period timers such as a delayed TPDO still run). A stall of the
+whole process, which the simulated robot cannot see, then stops the drives'
+clock too instead of timing out their heartbeat consumer; a master that keeps
+sending SYNC but no heartbeat still times it out, after the consumer time in
+SYNCs.
+
 Serving: `poll()` processes everything pending now, on the caller's thread
 (the loop's, so in-process drives never hold the GIL against it);
 `start_thread()`/`stop_thread()` serve from a thread instead (needed while
@@ -40,10 +51,16 @@ class SimDriveSet:
     """The simulated drives of one robot on one bus, sharing one plant."""
 
     def __init__(self, bus: can.BusABC, profile: DriveProfile, eds_path, axes: Sequence[AxisConfig], plant, *,
-                 boot: bool = True, quick_stop_cycles: int = 3, silent: Sequence[int] = ()):
+                 boot: bool = True, quick_stop_cycles: int = 3, silent: Sequence[int] = (), clock: str = "wall"):
         axes = tuple(axes)
         if len(axes) != 2:
             raise ValueError("the five-bar plant has two actuated axes (motor 2, motor 5)")
+        if clock not in ("wall", "sync"):
+            raise ValueError(f"clock must be 'wall' or 'sync', got {clock!r}")
+        self.clock = clock
+        self._dt_ns = int(round(plant.dt * 1e9))
+        self._sync_wall_ns = time.monotonic_ns()      # "sync": wall time of the last SYNC
+        self.syncs = 0
         self.bus = bus
         self.profile = profile
         self.plant = plant
@@ -60,7 +77,6 @@ class SimDriveSet:
         self._actions: collections.deque[Callable[[], None]] = collections.deque()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self.syncs = 0
         self.frames_in = 0
         self.frames_out = 0
         self.tx_errors = 0
@@ -68,6 +84,13 @@ class SimDriveSet:
             for d in self._order:
                 if not d.silent:
                     d.boot(reset_node=True)
+
+    def now_ns(self) -> int:
+        """The drives' clock in ns (see the module doc)."""
+        wall = time.monotonic_ns()
+        if self.clock == "wall":
+            return wall
+        return self.syncs * self._dt_ns + min(wall - self._sync_wall_ns, self._dt_ns)
 
     # --- sending --------------------------------------------------------------------------
     def _send(self, cob_id: int, data: bytes) -> None:
@@ -115,6 +138,9 @@ class SimDriveSet:
 
     def _on_sync(self, now_ns: int) -> None:
         self.syncs += 1
+        if self.clock == "sync":
+            self._sync_wall_ns = time.monotonic_ns()
+            now_ns = self.syncs * self._dt_ns
         live = [d for d in self._order if not d.silent]
         for d in live:
             if d.nmt == NMT_OPERATIONAL:
@@ -156,35 +182,34 @@ class SimDriveSet:
         """Process every frame pending now and the timers, on the caller's thread. Non-blocking."""
         if self._thread is not None:
             raise RuntimeError("poll() while the serving thread runs; stop_thread() first")
-        now = time.monotonic_ns()
-        self._tick(now)
+        now_ns = self.now_ns
+        self._tick(now_ns())
         n = 0
         recv = self.bus.recv
         while n < max_frames:
             msg = recv(0.0)
             if msg is None:
                 break
-            self._handle(msg, time.monotonic_ns())
+            self._handle(msg, now_ns())
             n += 1
         if n:
-            self._tick(time.monotonic_ns())
+            self._tick(now_ns())
         return n
 
     def serve_forever(self, stop: threading.Event) -> None:
         """Serve on the calling thread until `stop` is set (checked at least every 10 ms)."""
-        recv = self.bus.recv
+        recv, now_ns = self.bus.recv, self.now_ns
         wait_ns = 0
         while not stop.is_set():
             msg = recv(min(wait_ns, 10_000_000) / 1e9)
-            now = time.monotonic_ns()
             if msg is not None:
-                self._handle(msg, now)
+                self._handle(msg, now_ns())
                 for _ in range(255):
                     msg = recv(0.0)
                     if msg is None:
                         break
-                    self._handle(msg, time.monotonic_ns())
-            wait_ns = self._tick(time.monotonic_ns())
+                    self._handle(msg, now_ns())
+            wait_ns = self._tick(now_ns())
 
     def start_thread(self) -> None:
         if self._thread is not None:
@@ -233,10 +258,6 @@ class SimDriveSet:
         """EMCY and Fault (via Fault reaction active) at the next poll/tick."""
         d = self.drives[node_id]
         self._actions.append(lambda: d.fault(code, register, persistent))
-
-    def clear_fault(self, node_id: int) -> None:
-        d = self.drives[node_id]
-        self._actions.append(lambda: setattr(d, "fault_persistent", False))
 
     def power_cycle(self, node_id: int) -> None:
         """Reset the drive as if its power was cycled: boot-up frame, defaults, pre-operational."""

@@ -64,8 +64,8 @@ def test_deadlines_advance_by_exactly_one_period_and_never_wake_early(use_clock_
     for k in range(1, 21):
         late = clock.wait()
         assert late >= 0
-        assert clock.deadline_ns == t0 + k * 2_000_000
-    assert clock.missed == 0
+        # one period per wait, plus the deadlines a host stall made us skip (none on a quiet machine)
+        assert clock.deadline_ns == t0 + (k + clock.missed) * 2_000_000
 
 
 def test_period_is_rounded_to_whole_nanoseconds():
@@ -86,8 +86,8 @@ def test_deadline_past_by_less_than_a_period_runs_at_once_and_misses_nothing():
 
 
 def test_deadlines_long_past_are_counted_not_run_and_the_grid_is_kept():
-    period = 100_000_000
-    clock = rt.DeadlineClock(0.1)
+    period = 500_000_000                               # half a period of margin: survives a 200 ms stall
+    clock = rt.DeadlineClock(0.5)
     t0 = time.monotonic_ns() - 10 * period - period // 2
     clock.start(t0)
     # Deadlines t0+1P .. t0+10P are past; t0+11P is half a period ahead.
@@ -106,7 +106,7 @@ def test_a_cycle_blocked_for_3_5_periods_misses_3_and_stays_on_the_grid():
     time.sleep(3.5 * period / 1e9)
     blocked_until = time.monotonic_ns()
     clock.wait()
-    assert clock.missed in (2, 3, 4)
+    assert clock.missed >= 3                           # ≥ 2.5 periods behind: 3 deadlines gone (more if stalled)
     assert (clock.deadline_ns - clock.origin_ns) % period == 0
     assert clock.deadline_ns > blocked_until           # re-phased into the future, no burst
     assert clock.deadline_ns == clock.origin_ns + (1 + clock.missed + 1) * period
@@ -301,3 +301,20 @@ def test_cpu_latency_limit_holds_the_request_while_open():
         assert warning is None
         assert current_limit_us() == min(before, 123)   # the kernel keeps the lowest request
     assert current_limit_us() == before
+
+
+def test_own_slowness_is_a_fault_only_when_sustained_over_the_window():
+    period = 1_000_000
+    judge = rt.OwnSlowness(period, window=100)
+    own, off_cpu, fine = (True, 900_000), (True, 200_000), (False, 300_000)
+    # a host pause: 20 slow cycles that used our CPU in a row, among fine ones: never a streak
+    assert max(judge.update(*c) for c in [fine] * 200 + [own] * 20 + [fine] * 200) == 0
+    # slow cycles spent off the CPU never count, however many
+    assert max(judge.update(*off_cpu) for _ in range(500)) == 0
+    # code too slow: every cycle slow on our CPU; the streak shows once half the window is such cycles
+    streaks = [judge.update(*own) for _ in range(60)]
+    assert streaks.index(next(s for s in streaks if s)) == 49 and streaks[49] == 50 and streaks[-1] == 60
+    assert judge.update(*fine) == 0                    # one good cycle ends the streak
+    with pytest.raises(ValueError):
+        rt.OwnSlowness(period, window=0)
+

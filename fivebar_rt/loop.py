@@ -533,6 +533,7 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
                         calibration_note=calibration_note)
         if sim:
             daemon.bus_text = "simulated drives"
+            daemon.own_slowness.elsewhere_ns = lambda: drives.poll_ns   # the drives' work is not the loop's
         try:
             outcome = daemon.run()
         except TrajectoryError as exc:

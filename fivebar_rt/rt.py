@@ -17,7 +17,7 @@ import os
 import struct
 import time
 from array import array
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -410,22 +410,32 @@ class OwnSlowness:
     fine ones; code that is too slow makes nearly every cycle slow and fills
     the window within `window / 2` cycles.
 
+    `elsewhere_ns`, when set, returns the cumulative ns this thread spent on
+    work that is not the loop's (the in-process simulated drives, which on a
+    robot are hardware): that share of a cycle is not held against the loop.
+
     `update()` (once per cycle, a few integer operations, no allocation)
     returns the current streak of consecutive own slow cycles while the
     window is that full, else 0.
     """
 
-    def __init__(self, period_ns: int, window: int = 100):
+    def __init__(self, period_ns: int, window: int = 100, elsewhere_ns: Callable[[], int] | None = None):
         if window <= 0:
             raise ValueError(f"window must be positive, got {window}")
         self.cpu_limit_ns = period_ns // 2
         self.window = window
+        self.elsewhere_ns = elsewhere_ns
+        self._elsewhere_last = 0
         self.in_window = 0           # own slow cycles among the last `window`
         self.streak = 0              # consecutive own slow cycles
         self._ring = bytearray(window)
         self._i = 0
 
     def update(self, slow: bool, cpu_ns: int) -> int:
+        if self.elsewhere_ns is not None:
+            elsewhere = self.elsewhere_ns()
+            cpu_ns -= elsewhere - self._elsewhere_last
+            self._elsewhere_last = elsewhere
         own = 1 if slow and cpu_ns > self.cpu_limit_ns else 0
         i = self._i
         self.in_window += own - self._ring[i]

@@ -318,3 +318,16 @@ def test_own_slowness_is_a_fault_only_when_sustained_over_the_window():
     with pytest.raises(ValueError):
         rt.OwnSlowness(period, window=0)
 
+
+def test_own_slowness_leaves_out_work_done_elsewhere_on_the_thread():
+    """The in-process simulated drives' share of a cycle (hardware on a robot) is not the loop's."""
+    drives = {"ns": 0}
+    judge = rt.OwnSlowness(1_000_000, window=10, elsewhere_ns=lambda: drives["ns"])
+    streaks = []
+    for _ in range(20):
+        drives["ns"] += 700_000                     # 0.9 ms of CPU, 0.7 ms of it the drives'
+        streaks.append(judge.update(True, 900_000))
+    assert max(streaks) == 0
+    judge.elsewhere_ns = None                       # the same cycles, all counted as ours
+    assert max(judge.update(True, 900_000) for _ in range(20)) == 20
+

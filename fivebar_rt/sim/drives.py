@@ -80,6 +80,7 @@ class SimDriveSet:
         self.frames_in = 0
         self.frames_out = 0
         self.tx_errors = 0
+        self.poll_ns = 0        # wall time inside poll(): the simulated hardware's work on the caller's thread
         if boot:
             for d in self._order:
                 if not d.silent:
@@ -182,6 +183,7 @@ class SimDriveSet:
         """Process every frame pending now and the timers, on the caller's thread. Non-blocking."""
         if self._thread is not None:
             raise RuntimeError("poll() while the serving thread runs; stop_thread() first")
+        start_ns = time.perf_counter_ns()
         now_ns = self.now_ns
         self._tick(now_ns())
         n = 0
@@ -194,6 +196,7 @@ class SimDriveSet:
             n += 1
         if n:
             self._tick(now_ns())
+        self.poll_ns += time.perf_counter_ns() - start_ns
         return n
 
     def serve_forever(self, stop: threading.Event) -> None:

@@ -406,9 +406,12 @@ class OwnSlowness:
     ticks, and reading /proc costs tens of µs (`benchmarks/bench_rt_attribution.py`).
     So the judgement is over a window instead: slow cycles of our own making
     are a fault only while they are at least half of the last `window`
-    cycles. A host pause is a burst of a few such cycles among hundreds of
-    fine ones; code that is too slow makes nearly every cycle slow and fills
-    the window within `window / 2` cycles.
+    cycles (default 1000: a second at 1 kHz). A host pause is a burst of such
+    cycles among many fine ones (on this 2-core VM under a load of 10 from
+    other processes, at most 41 of any 100 and 91 of any 1000 cycles: caches
+    and cores shared with the others inflate our own CPU time too); code
+    that is too slow makes nearly every cycle slow and fills the window
+    within `window / 2` cycles.
 
     `elsewhere_ns`, when set, returns the cumulative ns this thread spent on
     work that is not the loop's (the in-process simulated drives, which on a
@@ -419,7 +422,7 @@ class OwnSlowness:
     window is that full, else 0.
     """
 
-    def __init__(self, period_ns: int, window: int = 100, elsewhere_ns: Callable[[], int] | None = None):
+    def __init__(self, period_ns: int, window: int = 1000, elsewhere_ns: Callable[[], int] | None = None):
         if window <= 0:
             raise ValueError(f"window must be positive, got {window}")
         self.cpu_limit_ns = period_ns // 2

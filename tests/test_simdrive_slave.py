@@ -21,12 +21,12 @@ _ch = itertools.count()
 
 
 class Bench:
-    def __init__(self):
+    def __init__(self, clock="wall"):
         channel = f"slave{next(_ch)}"
         self.sbus = open_bus({"interface": "virtual", "channel": channel})
         self.raw = open_bus({"interface": "virtual", "channel": channel})
         self.plant = StandInPlant()
-        self.sim = SimDriveSet(self.sbus, PROFILE, PROFILE.eds_path, AXES, self.plant)
+        self.sim = SimDriveSet(self.sbus, PROFILE, PROFILE.eds_path, AXES, self.plant, clock=clock)
         self.drive = self.sim.drive(1)
         self.cbus = open_bus({"interface": "virtual", "channel": channel})
         self.net = canopen.Network(self.cbus)
@@ -47,6 +47,13 @@ class Bench:
             if msg is not None and msg.arbitration_id == cob:
                 return bytes(msg.data)
         raise AssertionError(f"no frame on 0x{cob:03X}")
+
+    def wait_for(self, predicate, timeout=10.0):
+        """Until the serving thread has made `predicate` true (bounded; a host stall only delays it)."""
+        end = time.monotonic() + timeout
+        while not predicate():
+            assert time.monotonic() < end, "not reached within the bound"
+            time.sleep(0.002)
 
     def drain(self):
         while self.raw.recv(0.01) is not None:
@@ -153,24 +160,21 @@ def test_nmt_states_and_resets(bench):
     bench.drain()
     assert bench.expect(0x701, 0.2) == b"\x7f"                            # heartbeat, pre-operational
     bench.send(0x000, [0x02, 1])                                         # stop
-    time.sleep(0.05)
-    assert bench.drive.nmt == 0x04
+    bench.wait_for(lambda: bench.drive.nmt == 0x04)
     with pytest.raises(SdoCommunicationError):
         sdo.upload(0x1000, 0)                                            # no SDO in stopped
     bench.drain()
     assert bench.expect(0x701, 0.2) == b"\x04"
     bench.send(0x000, [0x82, 0])                                         # reset communication (all)
     assert bench.expect(0x701) == b"\x00"                                # boot-up
-    time.sleep(0.02)
-    assert bench.drive.nmt == 0x7F and bench.drive.value(0x1017, 0) == 0
+    bench.wait_for(lambda: bench.drive.nmt == 0x7F and bench.drive.value(0x1017, 0) == 0)
     sdo.download(0x6060, 0, b"\x04")
     bench.send(0x000, [0x82, 1])
     bench.expect(0x701)
     assert bench.drive.value(0x6060, 0) == 4                             # application objects survive
     bench.send(0x000, [0x81, 1])                                         # reset node
     bench.expect(0x701)
-    time.sleep(0.02)
-    assert bench.drive.value(0x6060, 0) == 0                             # ... but not a node reset
+    bench.wait_for(lambda: bench.drive.value(0x6060, 0) == 0)            # ... but not a node reset
 
 
 def test_no_tpdo_unless_operational_and_rpdo_length_checked(bench):
@@ -197,8 +201,39 @@ def test_consumer_heartbeat_timeout_faults_the_drive(bench):
     bench.send(0x77F, [0x05])                                            # the master's heartbeat, once
     emcy = bench.expect(0x081, timeout=0.5)
     assert emcy[:3] == (0x8130).to_bytes(2, "little") + bytes([0x11])
-    time.sleep(0.02)
-    assert bench.drive.state == CiA402State.FAULT
+    bench.wait_for(lambda: bench.drive.state == CiA402State.FAULT)      # after the 1 ms fault reaction
     with pytest.raises(SdoAbortedError) as err:
         sdo.download(0x1016, 1, (30).to_bytes(2, "little"))                  # too short for UNSIGNED32
     assert err.value.code == 0x06070013
+
+
+def test_in_process_drives_time_their_heartbeat_consumer_in_syncs():
+    """clock='sync' (the drives of `run --sim`): wall time with no SYNC (the whole process stalled) is no
+    time for the drives, while SYNCs without the master's heartbeat still time it out, after the
+    consumer time counted in SYNC periods (dt = 1 ms here)."""
+    bench = Bench(clock="sync")
+    try:
+        sdo = bench.node.sdo
+        sdo.download(0x1016, 1, ((127 << 16) | 30).to_bytes(4, "little"))   # consumer: 30 ms
+        bench.send(0x000, [0x01, 0])                                       # operational
+        bench.send(0x77F, [0x05])                                          # the master's heartbeat, once
+        time.sleep(0.3)                                                    # 10x the consumer time, no SYNC
+        assert bench.drive.stats["heartbeat_timeouts"] == 0 and bench.drive.state != CiA402State.FAULT
+        for n in range(1, 200):
+            bench.send(0x080, [])
+            bench.wait_for(lambda: bench.sim.syncs == n)
+            time.sleep(0.001)                                              # let its timers run
+            if bench.drive.stats["heartbeat_timeouts"]:
+                break
+        assert 29 <= n <= 33, n
+        bench.send(0x080, [])                                              # the 1 ms fault reaction: one SYNC
+        bench.wait_for(lambda: bench.drive.state == CiA402State.FAULT)
+        assert bench.drive.value(0x603F, 0) == 0x8130
+    finally:
+        bench.close()
+
+
+def test_the_drives_clock_must_be_wall_or_sync():
+    with pytest.raises(ValueError, match="clock"):
+        SimDriveSet(open_bus({"interface": "virtual", "channel": "clock-check"}), PROFILE, PROFILE.eds_path, AXES,
+                    StandInPlant(), clock="tai")

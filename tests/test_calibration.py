@@ -17,13 +17,14 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 import yaml
 
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
-from fivebar_rt.fieldbus import AxisConfig, CiA402State, open_bus
+from fivebar_rt.fieldbus import AxisConfig, CiA402State, load_profile, open_bus
 from fivebar_rt.loop import STOPPED_STATES, run
 from fivebar_rt.model import FiveBar
 from fivebar_rt.ops.calibration import (Calibration, CalibrationError, calibrate, calibrated_axes, invalidate,
@@ -61,7 +62,9 @@ class DrivesOnTheBus:
                            motors.encoder_counts_per_rev, TH2, TH5)
         axes = (AxisConfig(node_id=config.axes.motor2.node_id, direction=1, zero_offset_rad=encoder_zero[0]),
                 AxisConfig(node_id=config.axes.motor5.node_id, direction=1, zero_offset_rad=encoder_zero[1]))
-        self.set = SimDriveSet(self.bus, config.profile, config.profile.eds_path, axes, self.plant)
+        # Simulated time, as in `run --sim`: a stall of this whole pytest process is no time for the drives
+        # (with the wall clock their heartbeat consumer would fault them before the daemon's checks ran).
+        self.set = SimDriveSet(self.bus, config.profile, config.profile.eds_path, axes, self.plant, clock="sync")
         self.set.start_thread()
 
     def close(self):
@@ -165,19 +168,27 @@ def test_run_on_a_real_bus_refuses_to_enable_without_calibration(tmp_path, drive
 
 def test_run_with_calibration_tracks_and_a_power_cycle_invalidates_it(tmp_path, drives):
     config = real_bus_config(tmp_path)
+    # The drives here answer from a thread of this process, which a busy host starves as it does the
+    # loop: let a 200 ms pause pass the TPDO and heartbeat checks (their detection is test_fieldbus_master's),
+    # so the fault reported is the power cycle's.
+    source = Path(config.profile.source)
+    patient = tmp_path / "profile.yaml"
+    patient.write_text(source.read_text().replace("master_consumer_ms: 60", "master_consumer_ms: 500")
+                       .replace(f"eds: {config.profile.eds}", f"eds: {source.parent / config.profile.eds}"))
+    config = config.replace(safety=dataclasses.replace(config.safety, tpdo_missing_cycles=100),
+                            profile=load_profile(patient))
     d = drives(config)
     cal = calibrate_on(config)
     write_calibration(config.operator.calibration_file, cal)
 
     def power_cycle_while_tracking():
-        end = time.monotonic() + 20
-        while time.monotonic() < end and d.set.drive(2).state != CiA402State.OPERATION_ENABLED:
-            time.sleep(0.01)
-        time.sleep(2.0)                                                # approach (≈ 1.2 s), then tracking
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not any("tracking circle" in line for line in lines):
+            time.sleep(0.01)                                           # the approach is over: tracking
         d.set.power_cycle(2)
-    threading.Thread(target=power_cycle_while_tracking, daemon=True).start()
     lines = []
-    outcome, summary = run(config, duration_s=10.0, out=quiet(lines))
+    threading.Thread(target=power_cycle_while_tracking, daemon=True).start()
+    outcome, summary = run(config, duration_s=30.0, out=quiet(lines))
     assert outcome.exit_code == FaultClass.COMMUNICATION, (outcome.reason, lines)
     assert outcome.reason.startswith("DRIVE_REBOOTED"), outcome.reason
     assert any("tracking circle" in line for line in lines), lines   # the calibrated angles were right

@@ -3,6 +3,7 @@ IEC 61800-7-201, "state machine": statusword table and controlword command
 table), typed in here from the standard, not derived from the code."""
 import itertools
 import random
+import zlib
 
 import pytest
 
@@ -57,7 +58,7 @@ TRANSITIONS = {
 
 def _words(pattern: str, bits, width=16, samples=64):
     """All fixed bits of `pattern`, don't-cares and unlisted bits random."""
-    rng = random.Random(hash(pattern) & 0xFFFF)
+    rng = random.Random(zlib.crc32(pattern.encode()))     # the same samples in every process (hash() is salted)
     fields = pattern.split()
     out = []
     for _ in range(samples):

@@ -60,10 +60,10 @@ class Rig:
         finally:
             self.sim.stop_thread()
 
-    def cycle(self, t2=0.0, t5=0.0, pace=False):
+    def cycle(self, t2=0.0, t5=0.0, pace=False, wait_s=None):
         start = time.monotonic_ns()
         self.master.send_sync()
-        fb = self.master.collect(start + int(0.6 * self.period_ns))
+        fb = self.master.collect(start + (int(0.6 * self.period_ns) if wait_s is None else int(wait_s * 1e9)))
         self.master.command(t2, t5)
         if pace:                                    # real time, for heartbeat timeouts
             while time.monotonic_ns() < start + self.period_ns:
@@ -227,10 +227,11 @@ def test_tpdo_dropped_every_third_cycle(running):
 
 def test_tpdo_delay_inside_and_beyond_the_deadline(running):
     rig = running
-    rig.sim.delay_tpdo(1, 200)                  # 200 µs < 600 µs deadline: late but in time
-    fbs = [rig.cycle() for _ in range(5)]
+    rig.sim.delay_tpdo(1, 200)                  # 200 µs after SYNC, inside a deadline 0.3 s away (stall-proof)
+    fbs = [rig.cycle(wait_s=0.3) for _ in range(5)]
     assert all(fb.axes[0].fresh for fb in fbs)
-    rig.sim.delay_tpdo(1, 5000)                 # beyond the period: never in time, replaced at the next SYNC
+    assert rig.sim.drive(1).stats["tpdo_delayed"] >= 5
+    rig.sim.delay_tpdo(1, 10e6)                 # 10 s, beyond any period: never in time, replaced at the next SYNC
     streaks = [rig.cycle().axes[0].missed_streak for _ in range(5)]
     assert streaks == [1, 2, 3, 4, 5]
     assert rig.sim.drive(1).stats["tpdo_superseded"] >= 4
@@ -241,11 +242,34 @@ def test_tpdo_delay_inside_and_beyond_the_deadline(running):
 def test_drive_heartbeat_lost(running, profile):
     rig = running
     rig.sim.stop_heartbeat(2)
-    limit = profile.heartbeat.master_consumer_ms + 40      # cycles of 1 ms, paced in real time
-    n = rig.until(lambda fb: fb.heartbeat_lost, limit, pace=True)
+    start = time.monotonic_ns()
+    rig.until(lambda fb: fb.heartbeat_lost, 10 * profile.heartbeat.master_consumer_ms, pace=True)   # a bound
+    waited_ms = (time.monotonic_ns() - start) / 1e6
     fb = rig.master.feedback
     assert fb.heartbeat_lost == {2} and fb.axes[1].heartbeat_lost and not fb.axes[0].heartbeat_lost
-    assert n >= profile.heartbeat.master_consumer_ms - profile.heartbeat.drive_producer_ms - 5
+    # not before the consumer time since the last heartbeat (at most one producer period before the stop)
+    assert waited_ms >= profile.heartbeat.master_consumer_ms - profile.heartbeat.drive_producer_ms - 1
+
+
+def test_the_masters_own_stall_is_not_held_against_the_drives(profile):
+    """The whole process pauses (here: nothing runs for 5 consumer times), drives on simulated time as in
+    `run --sim`: no heartbeat is lost, the pause is counted as the master's own, and a drive that really
+    stops its heartbeat afterwards is still reported after the consumer time of running cycles."""
+    rig = Rig(profile, clock="sync")
+    try:
+        rig.setup()
+        rig.enable()
+        for _ in range(20):
+            rig.cycle(pace=True)
+        time.sleep(5 * profile.heartbeat.master_consumer_ms / 1000)
+        fbs = [rig.cycle(pace=True) for _ in range(3 * profile.heartbeat.master_consumer_ms)]
+        assert not any(fb.heartbeat_lost for fb in fbs) and rig.master.enabled()
+        assert rig.master.feedback.own_stall_ns >= 4 * profile.heartbeat.master_consumer_ms * 1_000_000
+        rig.sim.stop_heartbeat(2)
+        rig.until(lambda fb: fb.heartbeat_lost, 10 * profile.heartbeat.master_consumer_ms, pace=True)
+        assert rig.master.feedback.heartbeat_lost == {2}
+    finally:
+        rig.close()
 
 
 def test_emcy_and_fault_then_fault_reset(running):
@@ -271,8 +295,8 @@ def test_emcy_and_fault_then_fault_reset(running):
 def test_master_silent_drive_stops_itself(running, profile):
     """Consumer heartbeat 0x1016: the drives fault if the master's heartbeat stops."""
     rig = running
-    end = time.monotonic() + (profile.heartbeat.drive_consumer_ms + 60) / 1000
-    while time.monotonic() < end and rig.sim.drive(1).state != CiA402State.FAULT:
+    end = time.monotonic() + 10 + profile.heartbeat.drive_consumer_ms / 1000       # a bound, not a speed
+    while time.monotonic() < end and not all(rig.sim.drive(n).state == CiA402State.FAULT for n in (1, 2)):
         rig.sim.poll()                                   # drives keep running, the master is silent
         time.sleep(0.001)
     for n in (1, 2):

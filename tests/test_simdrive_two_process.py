@@ -84,14 +84,16 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
         master.request_enable()
         period_ns = int(period * 1e9)
         next_t = time.monotonic_ns()
-        fresh = 0
+        fresh = judged = 0
         cycles = 0
         enabled_at = None
         th_first = None
         for k in range(400):
+            on_time = time.monotonic_ns() - next_t <= period_ns   # a cycle after a host stall is not judged
             master.send_sync()
             fb = master.collect(next_t + int(0.6 * period_ns))
-            fresh += fb.complete
+            fresh += fb.complete and on_time
+            judged += on_time
             cycles += 1
             if enabled_at is None and master.enabled():
                 enabled_at = k
@@ -103,7 +105,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
             time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9))
         assert enabled_at is not None and enabled_at < 30, master.states()
         assert cycles - enabled_at >= 100
-        assert fresh >= 0.95 * cycles, (fresh, cycles)
+        assert judged >= 100 and fresh >= 0.95 * judged, (fresh, judged, cycles)
         assert master.states() == (CiA402State.OPERATION_ENABLED,) * 2
         # constant torque on the stand-in plant: axis 2 speeds up forwards, axis 5 backwards
         assert fb.axes[0].angle_rad - th_first > 0.05

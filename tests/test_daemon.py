@@ -222,7 +222,8 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
     try:
         wait_port(port, 10.0)
         drives = _start("simdrive", "--config", str(config), "--bus", bus)
-        time.sleep(1.0)
+        started = drives.stderr.readline()          # its start line: serving (bounded by the process's life)
+        assert "SIGINT/SIGTERM to stop" in started, started + drives.stderr.read()
         # A real bus and incremental encoders: no enable without a calibration (nothing moves) ...
         refused = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
         out, err = refused.communicate(timeout=60)

@@ -12,7 +12,7 @@ import pytest
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master
-from fivebar_rt.loop import STOPPED_STATES, Daemon, simulated_drives
+from fivebar_rt.loop import STOPPED_STATES, Daemon, Outcome, simulated_drives
 from fivebar_rt.safety import Fault, FaultClass
 from support import daemon_config_copy, free_port, wait_port
 
@@ -352,3 +352,12 @@ def test_host_stalls_of_the_whole_process_are_late_wakes_not_drive_faults(tmp_pa
     missed = int(out.split("missed deadlines: ")[1].split()[0])
     assert missed >= 3 * 100, out       # each 150 ms stall skips ~150 deadlines of 1 ms
     assert float(out.split("tracking error: RMS ")[1].split(" mm")[0]) <= 0.2
+
+
+def test_a_summary_before_any_tracking_has_no_nan(daemon_on_sim):
+    """No samples, no number: the summary says so instead of printing nan (and status has null)."""
+    daemon, drives, master = daemon_on_sim()
+    text = daemon.summary(Outcome(0, "signal SIGTERM"))
+    assert "nan" not in text.lower()
+    assert "tracking error: no tracking yet" in text and "no cycles timed yet" in text
+    assert daemon.tracking_rms_mm is None and daemon.status()["tracking"]["rms_mm"] is None

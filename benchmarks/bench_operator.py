@@ -198,7 +198,7 @@ def flood_main(args, config) -> None:
         flooder.stdin.close()
         flood_counts = json.loads(flooder.stdout.read().splitlines()[-1])
         flooder.wait(60)
-        stop_cycle = daemon.stop_started_cycle
+        stop_cycle = daemon.seq.stop_started_cycle
     finally:
         for p in (flooder, prober):
             if p is not None and p.poll() is None:

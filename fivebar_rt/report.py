@@ -75,9 +75,13 @@ def summary_text(daemon, outcome) -> str:
         "timing (µs)    median     p99   p99.9     max",
     ]
     for metric in ("wake_late", "wait", "compute", "total") + (("log",) if d.log is not None else ()):
+        if not s["cycles"]:
+            lines.append("  no cycles timed yet")
+            break
         lines.append(f"  {metric:<10} {us(metric, 'median'):8.1f}{us(metric, 'p99'):8.1f}"
                      f"{us(metric, 'p999'):8.1f}{us(metric, 'max'):8.1f}")
-    lines.append(f"tracking error: RMS {rms:.4f} mm, max {d.error_max * 1e3:.4f} mm")
+    lines.append("tracking error: no tracking yet" if rms is None else
+                 f"tracking error: RMS {rms:.4f} mm, max {d.error_max * 1e3:.4f} mm")
     lines.append(d.hardware.traffic_text())
     if d.log is not None:
         lines.append(f"log: {d.log.dropped} records dropped")

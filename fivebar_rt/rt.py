@@ -17,7 +17,7 @@ import os
 import struct
 import time
 from array import array
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -392,6 +392,60 @@ class TimingStats:
         for metric in METRICS:
             result[metric] = percentiles(self.window(metric))
         return result
+
+
+class OwnSlowness:
+    """Which slow cycles are the loop's own doing: the count behind the overrun-streak fault.
+
+    A slow cycle (`TimingStats.record`) is the code's when the loop thread
+    used more than half a period of CPU in it. Thread CPU time already leaves
+    out the time the guest kernel ran other tasks (run-queue delay), but on a
+    VM it includes the hypervisor's steal and a vCPU slowed by its host, and
+    the kernel shows steal only in 10 ms ticks (/proc/stat), too coarse for
+    a 1 ms cycle: over a run with hundreds of slow cycles it moved a few
+    ticks, and reading /proc costs tens of µs (`benchmarks/bench_rt_attribution.py`).
+    So the judgement is over a window instead: slow cycles of our own making
+    are a fault only while they are at least half of the last `window`
+    cycles (default 1000: a second at 1 kHz). A host pause is a burst of such
+    cycles among many fine ones (on this 2-core VM under a load of 10 from
+    other processes, at most 41 of any 100 and 91 of any 1000 cycles: caches
+    and cores shared with the others inflate our own CPU time too); code
+    that is too slow makes nearly every cycle slow and fills the window
+    within `window / 2` cycles.
+
+    `elsewhere_ns`, when set, returns the cumulative ns this thread spent on
+    work that is not the loop's (the in-process simulated drives, which on a
+    robot are hardware): that share of a cycle is not held against the loop.
+
+    `update()` (once per cycle, a few integer operations, no allocation)
+    returns the current streak of consecutive own slow cycles while the
+    window is that full, else 0.
+    """
+
+    def __init__(self, period_ns: int, window: int = 1000, elsewhere_ns: Callable[[], int] | None = None):
+        if window <= 0:
+            raise ValueError(f"window must be positive, got {window}")
+        self.cpu_limit_ns = period_ns // 2
+        self.window = window
+        self.elsewhere_ns = elsewhere_ns
+        self._elsewhere_last = 0
+        self.in_window = 0           # own slow cycles among the last `window`
+        self.streak = 0              # consecutive own slow cycles
+        self._ring = bytearray(window)
+        self._i = 0
+
+    def update(self, slow: bool, cpu_ns: int) -> int:
+        if self.elsewhere_ns is not None:
+            elsewhere = self.elsewhere_ns()
+            cpu_ns -= elsewhere - self._elsewhere_last
+            self._elsewhere_last = elsewhere
+        own = 1 if slow and cpu_ns > self.cpu_limit_ns else 0
+        i = self._i
+        self.in_window += own - self._ring[i]
+        self._ring[i] = own
+        self._i = i + 1 if i + 1 < self.window else 0
+        self.streak = self.streak + 1 if own else 0
+        return self.streak if 2 * self.in_window >= self.window else 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,12 +3,13 @@ IEC 61800-7-201, "state machine": statusword table and controlword command
 table), typed in here from the standard, not derived from the code."""
 import itertools
 import random
+import zlib
 
 import pytest
 
 from fivebar_rt.fieldbus import CiA402State as S
 from fivebar_rt.fieldbus import Target, next_controlword, state_from_statusword
-from fivebar_rt.sim import drives as simdrives
+from fivebar_rt.sim import states as simdrives
 
 # Statusword: state -> bits 6,5,3,2,1,0 as printed in the standard ("x" = don't care).
 #                                   b6 b5 b3 b2 b1 b0
@@ -57,7 +58,7 @@ TRANSITIONS = {
 
 def _words(pattern: str, bits, width=16, samples=64):
     """All fixed bits of `pattern`, don't-cares and unlisted bits random."""
-    rng = random.Random(hash(pattern) & 0xFFFF)
+    rng = random.Random(zlib.crc32(pattern.encode()))     # the same samples in every process (hash() is salted)
     fields = pattern.split()
     out = []
     for _ in range(samples):

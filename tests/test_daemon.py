@@ -13,6 +13,7 @@ from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master
 from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
+from fivebar_rt import report
 from fivebar_rt.loop import Daemon, Outcome, simulated_drives
 from fivebar_rt.safety import Fault, FaultClass
 from support import daemon_config_copy, free_port, wait_port
@@ -367,7 +368,7 @@ def test_host_stalls_of_the_whole_process_are_late_wakes_not_drive_faults(tmp_pa
 def test_a_summary_before_any_tracking_has_no_nan(daemon_on_sim):
     """No samples, no number: the summary says so instead of printing nan (and status has null)."""
     daemon, drives, master = daemon_on_sim()
-    text = daemon.summary(Outcome(0, "signal SIGTERM"))
+    text = report.summary_text(daemon, Outcome(0, "signal SIGTERM"))
     assert "nan" not in text.lower()
     assert "tracking error: no tracking yet" in text and "no cycles timed yet" in text
-    assert daemon.tracking_rms_mm is None and daemon.status()["tracking"]["rms_mm"] is None
+    assert daemon.tracking_rms_mm is None and report.status(daemon)["tracking"]["rms_mm"] is None

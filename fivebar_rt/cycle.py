@@ -5,8 +5,14 @@ all three compute the same torque from the same measured angles. Everything
 per cycle is preallocated here; `compute` allocates nothing it can reuse, and
 binds the methods it calls once (a bound-method lookup per call is a tenth of
 a microsecond each, in a step of a few).
+
+A NaN or infinite angle, reference value or torque is never clamped into a
+torque: `compute` then sets `finite` False, and the daemon's guard turns it
+into a fault (`safety.Guard.check_finite`) before anything reaches a drive.
 """
 from __future__ import annotations
+
+import math
 
 from .control.base import ControlOutput, JointReference, JointState
 from .control.estimator import VelocityObserver
@@ -28,6 +34,7 @@ class ControlStep:
         self.state, self.ref, self.out = JointState(), JointReference(), ControlOutput()
         self.x = self.y = 0.0
         self.saturated = 0
+        self.finite = True     # False: this cycle's inputs or torque held a NaN or ±inf (no torque to send)
         self._observe2, self._observe5 = self.observer2.update, self.observer5.update
         self._links = self.assembly.update
         self._law, self._applied = controller.update, controller.torque_applied
@@ -53,6 +60,12 @@ class ControlStep:
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
         ref = self._reference(t, self.ref)
+        # x·0 is 0 for every finite x and NaN for NaN and ±inf: one product tests every input. A NaN
+        # would pass the filters and the law unnoticed (every comparison with it is False) and stay
+        # in their state, so neither sees it.
+        if (th2 + th5 + ref.th2 + ref.th5 + ref.w2 + ref.w5 + ref.a2 + ref.a5 + ref.x + ref.y
+                + ref.payload2 + ref.payload5) * 0.0 != 0.0:
+            return self._not_finite(math.nan, math.nan)
         state = self.state
         state.th2, state.th5 = th2, th5
         state.w2 = self._observe2(th2, ref.a2)
@@ -62,12 +75,26 @@ class ControlStep:
         out = self._law(state, ref, self.out)
         limit, saturated = self.torque_limit_nm, 0
         tau2, tau5 = out.tau2, out.tau5
-        if not -limit <= tau2 <= limit:
+        if not -limit <= tau2 <= limit:          # also NaN (every comparison False): tested here, off the fast path
+            if tau2 * 0.0 != 0.0:
+                return self._not_finite(tau2, tau5)
             out.tau2 = tau2 = limit if tau2 > 0 else -limit
             saturated = SATURATED_2
         if not -limit <= tau5 <= limit:
+            if tau5 * 0.0 != 0.0:
+                return self._not_finite(tau2, tau5)
             out.tau5 = tau5 = limit if tau5 > 0 else -limit
             saturated |= SATURATED_5
         self.saturated = saturated
+        self.finite = True
         self._applied(tau2, tau5)
+        return out
+
+    def _not_finite(self, tau2: float, tau5: float):
+        """No clamp turns a NaN or ±inf into a torque: `out` carries the law's values as they are
+        (NaN when the law was not run), nothing is reported as applied to the law."""
+        out = self.out
+        out.tau2, out.tau5 = tau2, tau5
+        self.saturated = 0
+        self.finite = False
         return out

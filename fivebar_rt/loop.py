@@ -173,8 +173,11 @@ class Daemon:
             out = self.step.compute(t, th2, th5)                   # estimate, reference, control
             tau2, tau5 = out.tau2, out.tau5
             ref = self.step.ref
-            fault = self.guard.check(feedback, th2, th5, self.step.state.links, ref.x, ref.y,
-                                     tau2, tau5, self.slow_streak)   # limits, watchdogs
+            if self.step.finite:
+                fault = self.guard.check(feedback, th2, th5, self.step.state.links, ref.x, ref.y,
+                                         tau2, tau5, self.slow_streak)   # limits, watchdogs
+            else:                                                  # NaN/±inf: a fault, never a clamped torque
+                fault = self.guard.check_finite(th2, th5, ref, tau2, tau5)
             if fault is not None:
                 self._on_fault(fault)
                 tau2 = tau5 = 0.0

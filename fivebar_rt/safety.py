@@ -23,7 +23,7 @@ class FaultClass(enum.IntEnum):
     NONE = 0
     USAGE = 2            # bad config or command line
     SETUP = 3            # the bus or a drive failed during boot/configure/enable
-    TRAJECTORY = 4       # the path was refused before motion
+    TRAJECTORY = 4       # the path was refused before motion, or its reference became NaN/infinite
     CALIBRATION = 5      # not enabled: no valid encoder calibration (run `fivebar-rt calibrate`)
     DRIVE = 10           # a drive reported Fault or an EMCY
     COMMUNICATION = 11   # TPDOs missing, heartbeat lost, a drive rebooted
@@ -43,7 +43,9 @@ class Fault(enum.Enum):
     JOINT_LIMIT = (FaultClass.MOTION, "a motor angle left its limits")
     FOLLOWING_ERROR = (FaultClass.MOTION, "task-space following error above the limit")
     SINGULARITY = (FaultClass.MOTION, "the linkage came within the singularity margin")
-    BAD_TORQUE = (FaultClass.MOTION, "the control law produced a non-finite torque")
+    BAD_FEEDBACK = (FaultClass.MOTION, "a measured motor angle is NaN or infinite")
+    BAD_REFERENCE = (FaultClass.TRAJECTORY, "the reference is NaN or infinite")
+    BAD_TORQUE = (FaultClass.MOTION, "the control law produced a NaN or infinite torque")
     OVERRUN_STREAK = (FaultClass.TIMING, "too many consecutive slow cycles: the loop cannot keep its deadline")
     ESTOP = (FaultClass.ESTOP, "operator emergency stop")
 
@@ -73,6 +75,9 @@ class SafetyConfig:
             low, high = getattr(self, name)
             if not low < high:
                 raise ValueError(f"{name}: expected [min, max] with min < max, got [{low}, {high}]")
+
+
+REFERENCE_FIELDS = ("th2", "th5", "w2", "w5", "a2", "a5", "x", "y", "payload2", "payload5")   # control.base
 
 
 class Guard:
@@ -117,6 +122,9 @@ class Guard:
         fault = self.check_drives(feedback)
         if fault is not None:
             return fault
+        # NaN or ±inf before any comparison: each one below is False for NaN, so it would pass them all.
+        if (th2 + th5 + x_ref + y_ref + tau2 + tau5) * 0.0 != 0.0:
+            return self._not_finite(th2, th5, (("x", x_ref), ("y", y_ref)), tau2, tau5)
         c = self.config
         if self.prev_th2 is not None:
             jump = max(abs(th2 - self.prev_th2), abs(th5 - self.prev_th5))
@@ -136,10 +144,25 @@ class Guard:
         if margin < c.singularity_margin:
             self.detail = f"|sin| = {margin:.3f} < {c.singularity_margin}"
             return Fault.SINGULARITY
-        if not (math.isfinite(tau2) and math.isfinite(tau5)):
-            self.detail = f"T2 = {tau2}, T5 = {tau5}"
-            return Fault.BAD_TORQUE
         if slow_streak >= c.overrun_streak:
             self.detail = f"{slow_streak} consecutive slow cycles"
             return Fault.OVERRUN_STREAK
         return None
+
+    def check_finite(self, th2, th5, ref, tau2, tau5) -> Fault:
+        """The fault of a cycle whose control step saw or made a NaN or ±inf (`ControlStep.finite`
+        False): the angles first, then every value of the reference, then the law's torques."""
+        return self._not_finite(th2, th5, tuple((name, getattr(ref, name)) for name in REFERENCE_FIELDS),
+                                tau2, tau5)
+
+    def _not_finite(self, th2, th5, reference, tau2, tau5) -> Fault:
+        # Only on the way to a stop: builds its text.
+        if not (math.isfinite(th2) and math.isfinite(th5)):
+            self.detail = f"th2 = {th2}, th5 = {th5} rad"
+            return Fault.BAD_FEEDBACK
+        bad = ", ".join(f"{name} = {value}" for name, value in reference if not math.isfinite(value))
+        if bad:
+            self.detail = f"reference {bad}"
+            return Fault.BAD_REFERENCE
+        self.detail = f"T2 = {tau2}, T5 = {tau5}"
+        return Fault.BAD_TORQUE

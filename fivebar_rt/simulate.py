@@ -83,6 +83,10 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
         for k in range(cycles):
             t = k * dt
             out = compute(t, th2, th5)
+            if not step.finite:                      # where the daemon's guard stops (BAD_TORQUE, ...)
+                raise SimulationDiverged(f"scenario {scenario.name} with {controller_name}: NaN or infinite "
+                                         f"angle, reference or torque at t = {t:.3f} s (T2 = {out.tau2}, "
+                                         f"T5 = {out.tau5})")
             record((t, th2, th5, state.w2, state.w5, ref.th2, ref.th5, step.x, step.y, ref.x, ref.y,
                     out.tau2, out.tau5, out.s2, out.s5, out.sdot2, out.sdot5, step.saturated,
                     ref.w2, ref.w5, ref.a2, ref.a5))

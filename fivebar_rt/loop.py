@@ -542,10 +542,8 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
     finally:
         if server is not None:
             server.close()
-        if drives is not None:
-            drives.start_thread()  # serve the shutdown frames
-        if master is not None:
-            master.shutdown()
+        if master is not None:     # in --sim the drives answer it through its service hook, on this thread
+            master.shutdown()      # (a serving thread would make that hook raise, and the shutdown stop short)
             rebooted = sorted(master.feedback.booted_unexpectedly)
             if rebooted and calibration_file:
                 who = ", ".join(f"node {n}" for n in rebooted)

@@ -33,7 +33,7 @@ CONVERGED_TOL_M = 1e-3   # "within 1 mm and stays"
 class TrackingMetrics:
     converged_rms_mm: float     # RMS task-space error over the converged window
     converged_max_mm: float
-    time_to_1mm_s: float        # first time after which the error stays ≤ 1 mm (inf: never)
+    time_to_1mm_s: float        # s from the first sample until the error stays ≤ 1 mm (inf: never)
     peak_torque_nm: float
     chattering_nm_per_s: float  # torque total variation per second over the converged window
     saturated_pct: float        # % of cycles with either torque at its limit
@@ -60,7 +60,7 @@ def tracking_metrics(data, converged_from_s: float | None = None) -> TrackingMet
     window = t >= converged_from_s
     outside = np.nonzero(err > CONVERGED_TOL_M)[0]
     if outside.size == 0:
-        settle = float(t[0])
+        settle = 0.0                 # a duration from the run's first sample, as below
     elif outside[-1] == len(t) - 1:
         settle = float("inf")
     else:

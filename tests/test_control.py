@@ -29,7 +29,157 @@ def test_each_law_converges_on_the_nominal_plant_from_each_paper_start(controlle
     m = tracking_metrics(run.data)
     assert m.time_to_1mm_s < 1.0
     assert m.converged_rms_mm < 0.05
-    assert m.peak_torque_nm <= ROBOT_CONFIG.motors.torque_limit_nm
+    # The torques in run.data are after the limit (the clamp has its own test below); what the law
+    # asked for shows in `saturated`, set whenever its unclamped torque was beyond the limit.
+    asked_beyond = run.data["t"][run.data["saturated"] != 0]
+    if controller == "ctc" and start != "fig4":   # 13 cm off the path: the first ~90 ms at the limit
+        assert 0 < len(asked_beyond) <= 100 and asked_beyond.max() < 0.1
+    else:
+        assert len(asked_beyond) == 0
+
+
+class FixedLaw:
+    """A test-only control law: returns the torques it is given; records what it was told was applied."""
+    name = "fixed"
+
+    def __init__(self, tau2=0.0, tau5=0.0):
+        self.tau2, self.tau5, self.calls, self.applied = tau2, tau5, 0, []
+
+    def reset(self):
+        pass
+
+    def update(self, state, ref, out):
+        self.calls += 1
+        out.tau2, out.tau5 = self.tau2, self.tau5
+        return out
+
+    def torque_applied(self, tau2, tau5):
+        self.applied.append((tau2, tau5))
+
+
+class SpoiledReference:
+    """A real joint trajectory with one reference value replaced."""
+
+    def __init__(self, field, value):
+        self.inner = JointTrajectory(ROBOT, Path(PathConfig(kind="circle")))
+        self.field, self.value = field, value
+
+    def reference(self, t, out):
+        self.inner.reference(t, out)
+        setattr(out, self.field, self.value)
+        return out
+
+
+def _step(law, trajectory=None, limit=3.8):
+    from fivebar_rt.cycle import ControlStep
+    return ControlStep(ROBOT, law, trajectory or JointTrajectory(ROBOT, Path(PathConfig(kind="circle"))), 0.001,
+                       CONTROLLERS.estimator.velocity_bandwidth_hz, limit)
+
+
+TH2, TH5 = ROBOT.inverse_kinematics(0.155, 0.32)
+
+
+@pytest.mark.parametrize("asked, sent, bits", [
+    ((1.0, -2.0), (1.0, -2.0), 0),
+    ((3.8, -3.8), (3.8, -3.8), 0),
+    ((3.81, 0.0), (3.8, 0.0), 1),
+    ((0.0, -10.0), (0.0, -3.8), 2),
+    ((1e300, -1e300), (3.8, -3.8), 3),
+])
+def test_the_torque_limit_clamps_each_axis_and_says_which(asked, sent, bits):
+    from fivebar_rt.cycle import SATURATED_2, SATURATED_5
+    law = FixedLaw(*asked)
+    step = _step(law)
+    out = step.compute(0.0, TH2, TH5)
+    assert (out.tau2, out.tau5) == sent and law.applied == [sent]
+    assert step.saturated == bits == (SATURATED_2 if bits & 1 else 0) | (SATURATED_5 if bits & 2 else 0)
+    assert step.finite
+
+
+@pytest.mark.parametrize("asked", [(math.nan, 0.5), (0.5, math.inf), (-math.inf, 1.0), (9.0, math.nan)])
+def test_a_nan_or_infinite_torque_is_never_clamped_into_a_torque(asked):
+    """Before: NaN became -3.8 N·m (every comparison with NaN is False) and inf the limit."""
+    law = FixedLaw(*asked)
+    step = _step(law)
+    out = step.compute(0.0, TH2, TH5)
+    assert not step.finite and step.saturated == 0
+    assert not (math.isfinite(out.tau2) and math.isfinite(out.tau5))
+    assert law.applied == []                 # a law with memory is not told a torque was applied
+    law.tau2, law.tau5 = 0.5, 0.5            # the next finite cycle is a normal one again
+    out = step.compute(0.001, TH2, TH5)
+    assert step.finite and (out.tau2, out.tau5) == (0.5, 0.5)
+
+
+@pytest.mark.parametrize("th2, th5, field, value", [
+    (math.nan, TH5, None, None), (TH2, math.inf, None, None),
+    (TH2, TH5, "th2", math.nan), (TH2, TH5, "w5", math.inf), (TH2, TH5, "a2", -math.inf),
+    (TH2, TH5, "x", math.nan), (TH2, TH5, "payload5", math.nan),
+])
+def test_a_nan_angle_or_reference_reaches_neither_the_filters_nor_the_law(th2, th5, field, value):
+    law = FixedLaw(1.0, 1.0)
+    step = _step(law, SpoiledReference(field, value) if field else None)
+    out = step.compute(0.0, th2, th5)
+    assert not step.finite and law.calls == 0 and law.applied == []
+    assert math.isnan(out.tau2) and math.isnan(out.tau5)
+    assert math.isfinite(step.observer2.update(TH2)) and math.isfinite(step.observer5.update(TH5))   # no NaN kept
+
+
+def test_simulate_stops_on_a_non_finite_torque(monkeypatch):
+    """The offline loop has no guard: it ends where the daemon's would, instead of integrating a NaN."""
+    import fivebar_rt.simulate as sim
+    from fivebar_rt.simulate import SimulationDiverged
+    monkeypatch.setattr(sim, "build_controller", lambda *a, **k: FixedLaw(math.nan, 0.0))
+    with pytest.raises(SimulationDiverged, match=r"NaN or infinite angle, reference or torque at t = 0\.000 s"):
+        simulate(ROBOT_CONFIG, CONTROLLERS, named_scenario("fig5-circle"), "ctc")
+
+
+def _signals(t0=0.0):
+    """Hand-made run, 1 ms over [t0, t0 + 2] s, every figure known in closed form:
+    error 2 mm until 0.3 s, 0.5 mm after, one 1.2 mm excursion at 0.6 s and one 0.9 mm at 1.5 s (inside
+    the converged window, the second half); T2 3 N·m at 0.1 s, then 0 / 0.1 N·m alternating each cycle
+    from 1.0 s; T5 0.2·sin(2π·2·(t − t0)); 250 cycles saturated."""
+    k = np.arange(2001)
+    t = t0 + k * 1e-3
+    err = np.where(k < 300, 2e-3, 0.5e-3)
+    err[600], err[1500] = 1.2e-3, 0.9e-3
+    tau2 = np.zeros_like(t)
+    tau2[100] = 3.0
+    tau2[1000:] = 0.1 * (k[1000:] % 2)
+    tau5 = 0.2 * np.sin(2 * np.pi * 2 * k * 1e-3)
+    # the error split 3-4-5 between x and y, around a moving reference
+    x_ref, y_ref = 0.15 + 0.01 * np.sin(t), 0.37 + 0.0 * t
+    saturated = (k % 8 == 0).astype(np.int64)                      # 251 of 2001 ...
+    saturated[2000] = 0                                            # ... 250
+    return {"t": t, "x": x_ref + 0.6 * err, "y": y_ref - 0.8 * err, "x_ref": x_ref, "y_ref": y_ref,
+            "tau2": tau2, "tau5": tau5, "saturated": saturated}
+
+
+@pytest.mark.parametrize("t0", [0.0, 10.0])
+def test_tracking_metrics_of_hand_computed_signals(t0):
+    """`tracking_metrics` gates every convergence figure of the paper benchmark; here each figure
+    against its value worked out by hand (the window t ≥ t0 + 1 holds 1001 samples)."""
+    m = tracking_metrics(_signals(t0))
+    assert m.converged_from_s == pytest.approx(t0 + 1.0)
+    assert m.converged_rms_mm == pytest.approx(math.sqrt((1000 * 0.5 ** 2 + 0.9 ** 2) / 1001), rel=1e-9)
+    assert m.converged_max_mm == pytest.approx(0.9, rel=1e-9)
+    assert m.time_to_1mm_s == pytest.approx(0.601, abs=1e-9)        # after the last excursion, not the first entry
+    assert m.peak_torque_nm == 3.0
+    # T2: 1000 steps of 0.1 N·m; T5 over two full periods: 0.2 + 3 × 0.4 + 0.2 = 1.6 N·m; over 1.0 s.
+    assert m.chattering_nm_per_s == pytest.approx(100.0 + 1.6, rel=1e-9)
+    assert m.saturated_pct == pytest.approx(100 * 250 / 2001, rel=1e-12)
+
+
+def test_tracking_metrics_settling_time_edges():
+    data = _signals()
+    data["x"], data["y"] = data["x_ref"] + 0.3e-3, data["y_ref"]   # within 1 mm from the first sample
+    assert tracking_metrics(data).time_to_1mm_s == 0.0
+    late = _signals(10.0)                                          # the same run, its clock started at 10 s
+    late["x"], late["y"] = late["x_ref"] + 0.3e-3, late["y_ref"]
+    assert tracking_metrics(late).time_to_1mm_s == 0.0             # a duration, as when it settles later (0.601)
+    data["x"][-1] = data["x_ref"][-1] + 1.5e-3                     # out at the very end: never settled
+    assert tracking_metrics(data).time_to_1mm_s == math.inf
+    window = tracking_metrics(_signals(), converged_from_s=1.5)    # an explicit window: [1.5, 2] s, 501 samples
+    assert window.converged_rms_mm == pytest.approx(math.sqrt((500 * 0.5 ** 2 + 0.9 ** 2) / 501), rel=1e-9)
 
 
 def test_fsmc_meets_the_mismatched_plant_target():

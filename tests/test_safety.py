@@ -5,7 +5,7 @@ import pytest
 
 from fivebar_rt.fieldbus import CiA402State, Feedback
 from fivebar_rt.model import FiveBar
-from fivebar_rt.safety import Fault, Guard, SafetyConfig
+from fivebar_rt.safety import Fault, FaultClass, Guard, SafetyConfig
 
 ROBOT = FiveBar.table1()
 TH2, TH5 = math.radians(100), math.radians(80)
@@ -57,6 +57,42 @@ def test_singularity_margin_and_bad_torque():
     guard = Guard(SafetyConfig(singularity_margin=0.95))      # the reference posture has 0.887
     assert check(guard) is Fault.SINGULARITY
     assert check(Guard(SafetyConfig()), tau=(math.nan, 0.0)) is Fault.BAD_TORQUE
+
+
+def check_nonfinite(guard, th2=TH2, th5=TH5, x_ref=None, tau=(0.1, 0.2)):
+    links = ROBOT.link_state(TH2, TH5)
+    return guard.check(healthy_feedback(), th2, th5, links, links.px if x_ref is None else x_ref, links.py,
+                       tau[0], tau[1], 0)
+
+
+@pytest.mark.parametrize("kwargs, fault, detail", [
+    ({"th2": math.nan}, Fault.BAD_FEEDBACK, "th2 = nan, th5 = "),
+    ({"th5": -math.inf}, Fault.BAD_FEEDBACK, "th5 = -inf rad"),
+    ({"x_ref": math.nan}, Fault.BAD_REFERENCE, "reference x = nan"),
+    ({"tau": (0.1, math.inf)}, Fault.BAD_TORQUE, "T2 = 0.1, T5 = inf"),
+    ({"th2": math.nan, "tau": (math.nan, 0.0)}, Fault.BAD_FEEDBACK, "th2 = nan"),   # the cause, not its effect
+])
+def test_nan_or_inf_is_named_before_any_limit_compares_it(kwargs, fault, detail):
+    """Before: a NaN angle was a JOINT_LIMIT, a NaN reference passed every check (NaN > limit is False)."""
+    guard = Guard(SafetyConfig())
+    assert check_nonfinite(guard, **kwargs) is fault
+    assert detail in guard.detail
+    assert fault.fault_class is (FaultClass.TRAJECTORY if fault is Fault.BAD_REFERENCE else FaultClass.MOTION)
+
+
+def test_check_finite_names_every_bad_reference_value():
+    from fivebar_rt.control.base import JointReference
+    from fivebar_rt.safety import REFERENCE_FIELDS
+    assert REFERENCE_FIELDS == JointReference.__slots__       # every value a control step reads
+    guard = Guard(SafetyConfig())
+    ref = JointReference(TH2, TH5, 0.0, 0.0, 0.0, 0.0, 0.15, 0.37, 0.0, 0.0)
+    ref.a5, ref.payload2 = math.nan, math.inf
+    assert guard.check_finite(TH2, TH5, ref, math.nan, math.nan) is Fault.BAD_REFERENCE
+    assert guard.detail == "reference a5 = nan, payload2 = inf"
+    ref.a5 = ref.payload2 = 0.0
+    assert guard.check_finite(TH2, TH5, ref, math.nan, 0.3) is Fault.BAD_TORQUE
+    assert guard.detail == "T2 = nan, T5 = 0.3"
+    assert guard.check_finite(math.inf, TH5, ref, 0.1, 0.1) is Fault.BAD_FEEDBACK
 
 
 @pytest.mark.parametrize("spoil, fault", [

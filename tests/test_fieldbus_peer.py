@@ -23,6 +23,7 @@ import can
 import canopen
 import pytest
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, Master, load_profile
 from fivebar_rt.safety import Fault, Guard, SafetyConfig
@@ -201,12 +202,12 @@ def boot(rig):
 
 
 def enable(rig):
-    rig.master.request_enable()
+    rig.master.enable()
     seen = []
     for _ in range(50):
         fb = rig.cycle()
         seen.append(tuple(a.state for a in fb.axes))
-        if rig.master.enabled():
+        if rig.master.power() is Power.ENABLED:
             return seen
     raise AssertionError(f"not enabled after 50 cycles: {seen[-3:]}")
 
@@ -257,7 +258,7 @@ def test_the_cycle_sync_tpdo_rpdo_round_trips_with_values(rig):
                 sync, *previous = rig.commanded[-2]
                 units = round(previous[AXES.index(a)] * a.direction * 1000 / RATED_NM)
                 assert axis.torque_actual_nm == pytest.approx(a.direction * units * RATED_NM / 1000, abs=1e-12)
-    assert rig.guard.check_drives(fb) is None
+    assert rig.guard.check_drives(fb.axes) is None
     # The peer side: what canopen's RPDO map unpacked, SYNC by SYNC.
     for a in AXES:
         applied = {sync: (cw, units) for sync, cw, units in rig.peers[a.node_id].rpdos}
@@ -273,13 +274,13 @@ def running(rig):
     boot(rig)
     enable(rig)
     for _ in range(5):
-        assert rig.guard.check_drives(rig.cycle((0.2, 0.2))) is None
+        assert rig.guard.check_drives(rig.cycle((0.2, 0.2)).axes) is None
     return rig
 
 
 def _cycles_until_fault(rig, limit=20_000, **cycle_kw):
     for n in range(1, limit + 1):
-        fault = rig.guard.check_drives(rig.cycle(**cycle_kw))
+        fault = rig.guard.check_drives(rig.cycle(**cycle_kw).axes)
         if fault is not None:
             return n, fault
         time.sleep(0.001)                           # about the loop's pace: the limit is at least 20 s

@@ -19,6 +19,7 @@ from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.base import JointReference
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import CiA402State
+from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
 from fivebar_rt.fieldbus.codec import RPDO_BASE, SYNC_COB_ID
 from fivebar_rt.model import FiveBar
 from fivebar_rt.safety import Fault, FaultClass
@@ -311,7 +312,7 @@ def test_a_drive_that_never_enables_ends_in_the_enable_timeout_with_no_torque(mo
     assert tracked_s(summary) == 0.0
     torques = wire.torques()
     assert len(torques) >= 2 * cycles and not any(u for _, _, u in torques)
-    assert all(wire.drives.drive(n).state in loop.STOPPED_STATES for n in NODES), [wire.drives.drive(n).state for n in NODES]
+    assert all(wire.drives.drive(n).state in STOPPED_STATES for n in NODES), [wire.drives.drive(n).state for n in NODES]
 
 
 def test_a_drive_fault_while_enabling_ends_the_run_before_any_motion(monkeypatch):
@@ -338,4 +339,4 @@ def test_a_drive_fault_while_enabling_ends_the_run_before_any_motion(monkeypatch
     assert cycles < round(CONFIG.loop.enable_timeout_s * CONFIG.loop.rate_hz)   # not the timeout
     assert not any(u for _, _, u in wire.torques())
     assert wire.drives.drive(NODES[0]).state == CiA402State.FAULT
-    assert wire.drives.drive(NODES[1]).state in loop.STOPPED_STATES
+    assert wire.drives.drive(NODES[1]).state in STOPPED_STATES

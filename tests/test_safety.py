@@ -61,7 +61,7 @@ def test_singularity_margin_and_bad_torque():
 
 def check_nonfinite(guard, th2=TH2, th5=TH5, x_ref=None, tau=(0.1, 0.2)):
     links = ROBOT.link_state(TH2, TH5)
-    return guard.check(healthy_feedback(), th2, th5, links, links.px if x_ref is None else x_ref, links.py,
+    return guard.check(healthy_feedback().axes, th2, th5, links, links.px if x_ref is None else x_ref, links.py,
                        tau[0], tau[1], 0)
 
 

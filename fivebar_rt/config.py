@@ -4,11 +4,20 @@ Every section of every config file is a frozen dataclass built by
 `from_mapping`, which checks unknown keys, missing keys, types and value
 ranges, and raises one `ConfigError` naming the file, the dotted key and
 what was expected. The CLI turns that into one line on stderr and exit 2.
+
+Each numeric key declares its range once, where its field is declared
+(`checked(default, Range(...), ...)` or `required(Range(...), ...)`);
+docs/config.md lists them. `load_yaml` refuses what a config never needs and
+an attacker would use: files over a megabyte, aliases (no "billion laughs"),
+nesting deeper than `MAX_DEPTH`, duplicate keys (the second would silently
+replace the first). Messages quote values short and stay one bounded line.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import reprlib
 import types
 import typing
 from pathlib import Path
@@ -19,32 +28,134 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
 
+MAX_FILE_BYTES = 1 << 20      # the shipped files are a few kB: a megabyte is not a config
+MAX_DEPTH = 32                # the deepest shipped file nests 4 levels
+_KEY_CHARS, _TEXT_CHARS = 160, 400   # a message's key and text: one line, two at most on a terminal
+
+
+def _clip(text, limit: int) -> str:
+    text = re.sub(r"[\r\n]+", " ", str(text))   # one line, whatever a key or a value held
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+_repr = reprlib.Repr()
+_repr.maxstring = _repr.maxother = 40
+_repr.maxlist = _repr.maxtuple = _repr.maxdict = 4
+_repr.maxlevel = 2
+
+
+def short(value) -> str:
+    """A value quoted for a message: its repr, bounded (a megabyte of YAML must not become the message)."""
+    return _clip(_repr.repr(value), 60)
+
 
 class ConfigError(Exception):
     """A user mistake in a config file: one line, no traceback."""
 
     def __init__(self, source: str, key: str, expected: str):
-        self.source, self.key, self.expected = str(source), key, expected
-        where = f"{self.source}: {key}" if key else self.source
-        super().__init__(f"{where}: {expected}")
+        self.source, self.key, self.expected = str(source), _clip(key, _KEY_CHARS), _clip(expected, _TEXT_CHARS)
+        where = f"{self.source}: {self.key}" if key else self.source
+        super().__init__(f"{where}: {self.expected}")
 
 
-def load_yaml(path: str | Path) -> Any:
-    """Read one YAML document; unreadable or unparsable files are ConfigErrors."""
-    path = Path(path)
+class Invalid(ValueError):
+    """A cross-key rule broken inside one dataclass (`__post_init__`), naming the key it blames."""
+
+    def __init__(self, key: str, text: str):
+        self.key = key
+        super().__init__(text)
+
+
+class _Refused(Exception):
+    def __init__(self, key: str, text: str):
+        self.key, self.text = key, text
+
+
+class _Loader(yaml.SafeLoader):
+    """yaml.SafeLoader without aliases, deep nesting or duplicate keys; `1e6` is a number (as in YAML 1.2)."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._keys: list[str | None] = []      # the key path being composed, for messages
+
+    def _dotted(self, last: str | None = None) -> str:
+        parts = [p for p in self._keys + [last] if p]
+        return "".join(p if p.startswith("[") or i == 0 else "." + p for i, p in enumerate(parts))
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            anchor = self.peek_event().anchor
+            raise _Refused(self._dotted(_key_name(index)),
+                           f"alias *{_clip(anchor, 40)}: aliases are not accepted in a config (write the value out)")
+        if len(self._keys) >= MAX_DEPTH:
+            raise _Refused(self._dotted(), f"nested deeper than {MAX_DEPTH} levels")
+        self._keys.append(_key_name(index))
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._keys.pop()
+
+    def compose_mapping_node(self, anchor):
+        node = super().compose_mapping_node(anchor)
+        first: dict = {}
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode):
+                line = first.setdefault((key_node.tag, key_node.value), key_node.start_mark.line)
+                if line != key_node.start_mark.line:
+                    raise _Refused(self._dotted(_key_name(key_node)),
+                                   f"duplicate key at lines {line + 1} and {key_node.start_mark.line + 1} "
+                                   "(the second would silently replace the first)")
+        return node
+
+
+def _key_name(index) -> str | None:
+    if isinstance(index, yaml.ScalarNode):
+        return _clip(index.value, 40)
+    if isinstance(index, int):
+        return f"[{index}]"
+    return None
+
+
+_Loader.add_implicit_resolver(      # YAML 1.1 reads 1e6 as a string; whoever writes it means the number
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"))
+
+
+def _parse(text: str, source: str, key: str) -> Any:
+    loader = _Loader(text)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read file ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(str(path), "", "expected UTF-8 text") from None
-    try:
-        return yaml.safe_load(text)
+        return loader.get_single_data()
+    except _Refused as exc:
+        raise ConfigError(source, _join(key, exc.key) if exc.key else key, exc.text) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or "syntax error"
-        raise ConfigError(str(path), "", f"invalid YAML{at}: {problem}") from None
+        raise ConfigError(source, key, f"invalid YAML{at}: {problem}") from None
+    finally:
+        loader.dispose()
+
+
+def load_yaml(path: str | Path) -> Any:
+    """Read one YAML document; unreadable, oversized, unparsable or refused files are ConfigErrors."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read file ({exc.strerror or exc})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(str(path), "", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a config file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "", "expected UTF-8 text") from None
+    return _parse(text, str(path), "")
+
+
+def parse_value(text: str, source: str, key: str) -> Any:
+    """One YAML value given on the command line (`replay --set k_nm=1e3`), under load_yaml's rules."""
+    return _parse(text, source, key)
 
 
 def positive(value: float) -> bool:
@@ -55,14 +166,55 @@ def non_negative(value: float) -> bool:
     return value >= 0
 
 
+def _number(x) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The documented range of a key: [low, high] (or (low, high] with `low_open`), in `unit`.
+
+    Every element of a list value (joint limits, a point) must lie in it;
+    null passes only if `nullable`.
+    """
+    low: float
+    high: float
+    unit: str = ""
+    low_open: bool = False
+    nullable: bool = False
+
+    def __call__(self, value) -> bool:
+        if value is None:
+            return self.nullable
+        if isinstance(value, tuple):
+            return all(self(v) for v in value)
+        return (self.low < value if self.low_open else self.low <= value) and value <= self.high
+
+    def __str__(self) -> str:
+        text = f"{'(' if self.low_open else '['}{_number(self.low)}, {_number(self.high)}]"
+        return text + (f" {self.unit}" if self.unit else "")
+
+
+def _check(predicate, expected: str) -> dict:
+    if isinstance(predicate, Range):
+        expected = f"{expected} in {predicate}" + (" or null" if predicate.nullable else "")
+    return {"check": (predicate, expected)}
+
+
 def required(predicate, expected: str):
-    """A field with no default whose value `from_mapping` checks."""
-    return dataclasses.field(metadata={"check": (predicate, expected)})
+    """A field with no default whose value `from_mapping` checks (a `Range` adds itself to `expected`)."""
+    return dataclasses.field(metadata=_check(predicate, expected))
 
 
 def checked(default, predicate, expected: str):
-    """A field with a default whose value `from_mapping` checks."""
-    return dataclasses.field(default=default, metadata={"check": (predicate, expected)})
+    """A field with a default whose value `from_mapping` checks (a `Range` adds itself to `expected`)."""
+    return dataclasses.field(default=default, metadata=_check(predicate, expected))
+
+
+def declared(cls, name: str):
+    """(predicate, expected) of field `name` of `cls`: its documented range, for cross-key rules and docs."""
+    return next(f for f in dataclasses.fields(cls) if f.name == name).metadata["check"]
+
 
 
 def _type_name(tp) -> str:
@@ -94,21 +246,21 @@ def _convert(tp, value, source: str, key: str):
                 return _convert(arg, value, source, key)
             except ConfigError:
                 continue
-        raise ConfigError(source, key, f"expected {_type_name(tp)}, got {value!r}")
+        raise ConfigError(source, key, f"expected {_type_name(tp)}, got {short(value)}")
     if tp is type(None):
         if value is None:
             return None
-        raise ConfigError(source, key, f"expected null, got {value!r}")
+        raise ConfigError(source, key, f"expected null, got {short(value)}")
     if origin is typing.Literal:
         if value in typing.get_args(tp):
             return value
-        raise ConfigError(source, key, f"expected {_type_name(tp)}, got {value!r}")
+        raise ConfigError(source, key, f"expected {_type_name(tp)}, got {short(value)}")
     if dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, source, key)
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list):
-            raise ConfigError(source, key, f"expected a list, got {value!r}")
+            raise ConfigError(source, key, f"expected a list, got {short(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(args[0], v, source, f"{key}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
@@ -117,7 +269,7 @@ def _convert(tp, value, source: str, key: str):
     if origin is dict:
         kt, vt = typing.get_args(tp)
         if not isinstance(value, dict):
-            raise ConfigError(source, key, f"expected a mapping, got {value!r}")
+            raise ConfigError(source, key, f"expected a mapping, got {short(value)}")
         return types.MappingProxyType(
             {_convert(kt, k, source, key): _convert(vt, v, source, f"{key}.{k}") for k, v in value.items()}
         )
@@ -130,27 +282,27 @@ def _convert(tp, value, source: str, key: str):
     elif tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if not math.isfinite(value):
-                raise ConfigError(source, key, f"expected a finite number, got {value!r}")
+                raise ConfigError(source, key, f"expected a finite number, got {short(value)}")
             return float(value)
     elif tp is str:
         if isinstance(value, str):
             return value
     else:
         raise TypeError(f"unsupported config type {tp!r} at {key}")
-    raise ConfigError(source, key, f"expected {_type_name(tp)}, got {value!r}")
+    raise ConfigError(source, key, f"expected {_type_name(tp)}, got {short(value)}")
 
 
 def from_mapping(cls, data: Any, source: str | Path, key: str = ""):
     """Build frozen dataclass `cls` from a YAML mapping, checking everything."""
     source = str(source)
     if not isinstance(data, Mapping):
-        raise ConfigError(source, key or "(top level)", f"expected a mapping, got {data!r}")
+        raise ConfigError(source, key or "(top level)", f"expected a mapping, got {short(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for name in data:
         if name not in fields:
             known = ", ".join(sorted(fields))
-            shown = name if isinstance(name, str) and name.isprintable() and name.strip() == name else repr(name)
+            shown = name if isinstance(name, str) and name.isprintable() and name.strip() == name else short(name)
             raise ConfigError(source, _join(key, shown), f"unknown key (expected one of: {known})")
     values = {}
     for name, field in fields.items():
@@ -162,12 +314,14 @@ def from_mapping(cls, data: Any, source: str | Path, key: str = ""):
         value = _convert(hints[name], data[name], source, sub)
         constraint = field.metadata.get("check")
         if constraint is not None and not constraint[0](value):
-            raise ConfigError(source, sub, f"expected {constraint[1]}, got {data[name]!r}")
+            raise ConfigError(source, sub, f"expected {constraint[1]}, got {short(data[name])}")
         values[name] = value
     try:
         return cls(**values)
     except ConfigError:
         raise
+    except Invalid as exc:     # a cross-key rule that names its key
+        raise ConfigError(source, _join(key, exc.key), str(exc)) from None
     except ValueError as exc:  # cross-field checks in __post_init__
         raise ConfigError(source, key or "(top level)", str(exc)) from None
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ..config import ConfigError, from_mapping, load_yaml
+from ..config import ConfigError, from_mapping, load_yaml, parse_value
 from ..model import FiveBar
 from .ctc import ComputedTorque, CTCGains
 from .estimator import EstimatorConfig
@@ -31,12 +31,11 @@ def load_controllers(path: str | Path) -> ControllersConfig:
 def with_overrides(config: ControllersConfig, name: str, overrides: dict[str, str], source="--set"):
     """A copy with `key=value` overrides of one controller's gains (replay what-ifs)."""
     import dataclasses
-    import yaml
     section = dataclasses.asdict(getattr(config, name))
     for key, text in overrides.items():
         if key not in section:
             raise ConfigError(source, f"{name}.{key}", f"unknown gain (expected one of: {', '.join(section)})")
-        section[key] = yaml.safe_load(text)
+        section[key] = parse_value(text, source, f"{name}.{key}")
     gains = from_mapping(type(getattr(config, name)), section, source, name)
     return dataclasses.replace(config, **{name: gains})
 

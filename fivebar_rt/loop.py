@@ -26,7 +26,7 @@ from . import __version__, notify
 from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
-from .daemon_config import DaemonConfig
+from .daemon_config import DaemonConfig, check_daemon_config, check_path
 from .fieldbus import CiA402State, FieldbusError, Master, emcy_text, open_bus
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
 from .model import FiveBar
@@ -75,7 +75,7 @@ class Daemon:
         self.duration_s = duration_s if duration_s is not None else config.trajectory.duration_s
         self.robot = FiveBar(config.robot.robot)
         self.path = Path(config.trajectory.path)
-        self.guard = Guard(config.safety)
+        self.guard = Guard(config.safety, torque_limit_nm=config.robot.motors.torque_limit_nm, period_s=self.period_s)
         self.clock = DeadlineClock(self.period_s)
         self.stats = TimingStats(self.period_s)
         self.tpdo_wait_ns = round(config.loop.tpdo_wait_fraction * self.period_s * 1e9)
@@ -465,6 +465,11 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
     from .ops.calibration import CalibrationError, calibrated_axes, check_positions, invalidate, now_text
 
     say = out or (lambda text: print(text, file=sys.stderr, flush=True))
+    check_daemon_config(config)    # check-config's rules, after any override: ConfigError (exit 2)
+    try:
+        check_path(config)         # before anything opens: exit 4 with the time and the point
+    except TrajectoryError as exc:
+        return _refused(FaultClass.TRAJECTORY, str(exc), say)
     period_s = 1.0 / config.loop.rate_hz
     log = bus = master = drives = server = None
     try:

@@ -13,7 +13,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from .config import checked, positive
+from .config import Invalid, Range, checked
 from .fieldbus.cia402 import CiA402State
 from .model.kinematics import singularity_measures
 
@@ -44,6 +44,8 @@ class Fault(enum.Enum):
     FOLLOWING_ERROR = (FaultClass.MOTION, "task-space following error above the limit")
     SINGULARITY = (FaultClass.MOTION, "the linkage came within the singularity margin")
     BAD_TORQUE = (FaultClass.MOTION, "the control law produced a non-finite torque")
+    TORQUE_SATURATION = (FaultClass.MOTION, "torque held at the limit while tracking (blocked, overloaded or "
+                                            "unable to follow the path)")
     OVERRUN_STREAK = (FaultClass.TIMING, "too many consecutive slow cycles: the loop cannot keep its deadline")
     ESTOP = (FaultClass.ESTOP, "operator emergency stop")
 
@@ -56,38 +58,63 @@ class Fault(enum.Enum):
         return self.value[1]
 
 
+# Bounds in time of the counts below, at the configured rate (daemon_config.check_daemon_config):
+TPDO_LOSS_MAX_S = 0.020      # 20 ms without a drive's position is control on stale data
+STOP_TIMEOUT_MAX_S = 2.0     # quick stop and disable confirmed within 2 s, or the stop is reported unconfirmed
+ENCODER_SPEED_MAX_RADPS = 2 * math.pi * 6000 / 60   # a jump per cycle above 6000 rpm is no real motion
+_DISTANCE = Range(0.0, 0.05, "m", low_open=True)
+_MARGIN = Range(0.0, 1.0, "|sin|", low_open=True)
+
+
 @dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
-    th2_limits_deg: tuple[float, float] = (40.0, 200.0)
-    th5_limits_deg: tuple[float, float] = (-20.0, 140.0)
-    following_error_m: float = checked(0.005, positive, "a positive distance (m)")            # while tracking
-    approach_following_error_m: float = checked(0.02, positive, "a positive distance (m)")   # during the approach
-    singularity_margin: float = checked(0.15, positive, "a positive |sin| margin")   # below the path check's
-    tpdo_missing_cycles: int = checked(3, positive, "a positive number of cycles")
-    encoder_jump_rad: float = checked(0.05, positive, "a positive angle per cycle (rad)")
-    overrun_streak: int = checked(5, positive, "a positive number of consecutive slow cycles")
-    stop_timeout_cycles: int = checked(100, positive, "a positive number of cycles")
+    # [min, max]: within one revolution and around operator.reference_posture_deg (checked with it)
+    th2_limits_deg: tuple[float, float] = checked((40.0, 200.0), Range(-360.0, 360.0, "°"), "[min, max], each")
+    th5_limits_deg: tuple[float, float] = checked((-20.0, 140.0), Range(-360.0, 360.0, "°"), "[min, max], each")
+    following_error_m: float = checked(0.005, _DISTANCE, "a distance")                     # while tracking
+    approach_following_error_m: float = checked(0.02, Range(0.0, 0.1, "m", low_open=True), "a distance")
+    singularity_margin: float = checked(0.15, _MARGIN, "a margin")      # below trajectory.singularity_margin
+    tpdo_missing_cycles: int = checked(3, Range(1, 1000, "cycles"), "a count (≤ 20 ms at the loop rate)")
+    encoder_jump_rad: float = checked(0.05, Range(0.0, 1.0, "rad", low_open=True),
+                                      "an angle per cycle (≤ 6000 rpm at the loop rate)")
+    overrun_streak: int = checked(5, Range(1, 10000, "cycles"), "a count of consecutive slow cycles")
+    stop_timeout_cycles: int = checked(100, Range(1, 100000, "cycles"), "a count (≤ 2 s at the loop rate)")
+    # 0.5 s: a tracking transient saturates for tens of ms (the shipped runs: 0 cycles); the motor's peak
+    # torque (3× rated) is allowed for seconds, so half a second stops a blocked or overloaded arm well before
+    # the motor or the drive overheats, yet never trips on a reachable path.
+    torque_saturation_s: float = checked(0.5, Range(0.005, 2.0, "s"), "a time at the torque limit while tracking")
 
     def __post_init__(self):
         for name in ("th2_limits_deg", "th5_limits_deg"):
             low, high = getattr(self, name)
             if not low < high:
-                raise ValueError(f"{name}: expected [min, max] with min < max, got [{low}, {high}]")
+                raise Invalid(name, f"expected [min, max] with min < max, got [{low:g}, {high:g}]")
+            if high - low >= 360.0:
+                raise Invalid(name, f"expected limits within one revolution (max − min < 360°), got "
+                                    f"[{low:g}, {high:g}]")
 
 
 class Guard:
     """Per-cycle checks; `detail` holds a human-readable account of the last fault."""
 
-    def __init__(self, config: SafetyConfig):
+    def __init__(self, config: SafetyConfig, *, torque_limit_nm: float | None = None, period_s: float = 0.001):
         self.config = config
         self.th2_min, self.th2_max = (math.radians(v) for v in config.th2_limits_deg)
         self.th5_min, self.th5_max = (math.radians(v) for v in config.th5_limits_deg)
         self.following_limit = config.approach_following_error_m
         self.prev_th2 = self.prev_th5 = None
         self.detail = ""
+        # Torque saturation: |T| at the limit (within the drives' unit) for this many tracking cycles.
+        # None: no limit known (unit tests of the other checks).
+        self.saturation_nm = None if torque_limit_nm is None else torque_limit_nm - 1e-4
+        self.saturation_cycles = max(1, math.ceil(config.torque_saturation_s / period_s - 1e-9))
+        self.tracking = False
+        self.saturated2 = self.saturated5 = 0   # consecutive tracking cycles at the limit, per motor
 
     def set_tracking(self, tracking: bool) -> None:
         c = self.config
+        self.tracking = tracking
+        self.saturated2 = self.saturated5 = 0
         self.following_limit = c.following_error_m if tracking else c.approach_following_error_m
 
     def check_drives(self, feedback) -> Fault | None:
@@ -139,6 +166,15 @@ class Guard:
         if not (math.isfinite(tau2) and math.isfinite(tau5)):
             self.detail = f"T2 = {tau2}, T5 = {tau5}"
             return Fault.BAD_TORQUE
+        if self.tracking and self.saturation_nm is not None:
+            limit = self.saturation_nm
+            self.saturated2 = self.saturated2 + 1 if (tau2 >= limit or tau2 <= -limit) else 0
+            self.saturated5 = self.saturated5 + 1 if (tau5 >= limit or tau5 <= -limit) else 0
+            if self.saturated2 >= self.saturation_cycles or self.saturated5 >= self.saturation_cycles:
+                motor, tau = ("T2", tau2) if self.saturated2 >= self.saturation_cycles else ("T5", tau5)
+                self.detail = (f"{motor} = {tau:+.3f} N·m at the limit for {self.saturation_cycles} cycles "
+                               f"(safety.torque_saturation_s = {c.torque_saturation_s:g} s)")
+                return Fault.TORQUE_SATURATION
         if slow_streak >= c.overrun_streak:
             self.detail = f"{slow_streak} consecutive slow cycles"
             return Fault.OVERRUN_STREAK

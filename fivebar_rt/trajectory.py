@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from .config import checked, non_negative, positive
+from .config import Range, checked
 from .control.base import JointReference
 from .model import FiveBar, KinematicsError
 from .model import kinematics
@@ -26,19 +26,27 @@ class TrajectoryError(ValueError):
     """A path that cannot run: it leaves the workspace or nears a singularity."""
 
 
+# The robot reaches at most l2 + l3 (0.5 m shipped); points and sizes beyond a few metres are typos.
+# Whether a path is reachable is `check_workspace`'s job (exit 4 with the time and the point).
+_POINT = Range(-5.0, 5.0, "m")
+_SIZE = Range(0.0, 2.0, "m", low_open=True)
+MAX_TABLE_CYCLES = 1 << 16   # SampledTrajectory rows (≈ 400 bytes each, 26 MB locked at most): 65 s at 1 kHz
+
+
 @dataclass(frozen=True, kw_only=True)
 class PathConfig:
     kind: PathKind
-    center_m: tuple[float, float] = (0.155, 0.35)     # circle, lemniscate
-    radius_m: float = checked(0.05, positive, "a positive radius (m)")              # circle
-    start_angle_deg: float = 0.0                       # circle: where on the circle t = 0 is
-    half_width_m: float = checked(0.08, positive, "a positive half-width (m)")      # lemniscate, along x
-    half_height_m: float = checked(0.05, positive, "a positive half-height (m)")    # lemniscate, along y
-    start_m: tuple[float, float] = (0.08, 0.33)        # line, point-to-point
-    end_m: tuple[float, float] = (0.23, 0.33)          # line, point-to-point
-    period_s: float = checked(2.0, positive, "a positive period (s)")    # one lap / one back-and-forth at speed 1
-    speed: float = checked(1.0, positive, "a positive speed factor")     # multiplies the path rate
-    ramp_s: float = checked(0.0, non_negative, "a ramp time ≥ 0 (s)")    # speed ramps from rest over this time
+    center_m: tuple[float, float] = checked((0.155, 0.35), _POINT, "a point (x, y), each")     # circle, lemniscate
+    radius_m: float = checked(0.05, _SIZE, "a positive radius")                                 # circle
+    start_angle_deg: float = checked(0.0, Range(-360.0, 360.0, "°"), "an angle")    # circle: where t = 0 is
+    half_width_m: float = checked(0.08, _SIZE, "a positive half-width")                         # lemniscate, along x
+    half_height_m: float = checked(0.05, _SIZE, "a positive half-height")                       # lemniscate, along y
+    start_m: tuple[float, float] = checked((0.08, 0.33), _POINT, "a point (x, y), each")   # line, point-to-point
+    end_m: tuple[float, float] = checked((0.23, 0.33), _POINT, "a point (x, y), each")     # line, point-to-point
+    # one lap / one back-and-forth at speed 1
+    period_s: float = checked(2.0, Range(0.05, 600.0, "s"), "a period")
+    speed: float = checked(1.0, Range(0.0, 10.0, low_open=True), "a positive speed factor")     # multiplies the path rate
+    ramp_s: float = checked(0.0, Range(0.0, 60.0, "s"), "a ramp time")     # speed ramps from rest over this time
 
 
 class Path:
@@ -206,11 +214,18 @@ class SampledTrajectory:
         return out
 
 
+def table_cycles(config: PathConfig, dt: float) -> float:
+    """Rows a table of the path's ramp and one period takes at period `dt` (the daemon refuses more
+    than MAX_TABLE_CYCLES: the table is built and locked in memory before the drives enable)."""
+    return (config.ramp_s + config.period_s / config.speed) / dt
+
+
 def joint_trajectory(robot: FiveBar, path: Path, dt: float):
     """The joint references of `path` for a loop of period `dt`: tabulated when the path repeats
-    on the control grid, computed live otherwise (point-to-point moves, odd periods)."""
+    on the control grid, computed live otherwise (point-to-point moves, odd periods, and paths
+    whose table would exceed MAX_TABLE_CYCLES rows)."""
     live = JointTrajectory(robot, path)
-    if path.duration_s is not None:
+    if path.duration_s is not None or table_cycles(path.config, dt) > MAX_TABLE_CYCLES:
         return live
     period_cycles = path.config.period_s / path.config.speed / dt
     if abs(period_cycles - round(period_cycles)) > 1e-9 * period_cycles:

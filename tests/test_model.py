@@ -234,10 +234,10 @@ def test_power_balance_with_torque():
 @pytest.mark.parametrize(
     "key, value, message",
     [
-        ("l2_m", -0.25, "robot.l2_m: expected a positive length (m), got -0.25"),
-        ("m3_kg", 0, "robot.m3_kg: expected a positive mass (kg), got 0"),
+        ("l2_m", -0.25, "robot.l2_m: expected a length in [0.01, 2] m, got -0.25"),
+        ("m3_kg", 0, "robot.m3_kg: expected a mass in (0, 20] kg, got 0"),
         ("j3_kgm2", "heavy", "robot.j3_kgm2: expected a number, got 'heavy'"),
-        ("l1_m", 2.0, "robot: geometry cannot close: l1_m = 2 m must be shorter than the sum"),
+        ("l1_m", 1.5, "robot.l1_m: geometry cannot close: l1_m = 1.5 m must be shorter than the sum"),
         ("working_mode", "sideways", "robot.working_mode: expected one of 'elbows-out'"),
         ("mass", 1.0, "robot.mass: unknown key"),
     ],

@@ -6,14 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..config import positive, required
+from ..config import Range, required
 from ..model import FiveBar
 from .base import ControlOutput, JointReference, JointState
 
 
 @dataclass(frozen=True, kw_only=True)
 class CTCGains:
-    lambda_per_s: float = required(positive, "a positive bandwidth (1/s)")
+    lambda_per_s: float = required(Range(0.0, 500.0, "1/s", low_open=True), "a positive bandwidth")
 
 
 class ComputedTorque:

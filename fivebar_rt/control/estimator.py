@@ -10,16 +10,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..config import positive, required
+from ..config import Range, required
 
 
 @dataclass(frozen=True, kw_only=True)
 class EstimatorConfig:
-    velocity_bandwidth_hz: float = required(positive, "a positive observer bandwidth (Hz)")
-
-    def __post_init__(self):
-        if self.velocity_bandwidth_hz > 200.0:
-            raise ValueError("velocity_bandwidth_hz above 200 Hz passes encoder quantisation noise")
+    # above 200 Hz the observer passes the encoder's quantisation noise into the speed
+    velocity_bandwidth_hz: float = required(Range(0.0, 200.0, "Hz", low_open=True), "a positive observer bandwidth")
 
 
 class VelocityObserver:

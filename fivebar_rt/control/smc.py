@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 from math import tanh
 
-from ..config import checked, non_negative, positive, required
+from ..config import Range, checked, required
 from ..model import FiveBar
 from .base import ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
@@ -28,31 +28,44 @@ FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this 
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
 
+# Gain ranges (docs/config.md): wide enough for any tuning of this robot, narrow enough that a typo
+# of a few orders of magnitude is refused. The daemon also holds k_nm / kf_nm to the torque limit and
+# the filter cut-offs below its Nyquist rate (daemon_config.check_daemon_config).
+_SLOPE = Range(0.0, 500.0, "1/s", low_open=True)
+_GAIN_NM = Range(0.0, 100.0, "N·m", low_open=True)
+_CUTOFF = Range(0.0, 1000.0, "Hz", low_open=True)
+_CUTOFF0 = Range(0.0, 1000.0, "Hz")
+_ADAPT = Range(0.0, 1e4)
+_PAYLOAD = Range(0.0, 10.0, "kg", low_open=True)
+_APPROACH = Range(0.0, 20.0, "rad/s")
+
+
 @dataclass(frozen=True, kw_only=True)
 class SMCGains:
-    lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
-    k_nm: float = required(positive, "a positive switching gain (N·m)")
-    phi_radps: float = required(positive, "a positive boundary-layer width (rad/s)")
-    sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
-    disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
-    payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
-    payload_max_kg: float = checked(2.0, positive, "a positive bound on the payload estimate (kg)")
-    approach_speed_radps: float = checked(0.0, non_negative, "a speed ≥ 0 (rad/s; 0 = the paper's surface)")
-    friction_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
+    lambda_per_s: float = required(_SLOPE, "a positive sliding-surface slope")
+    k_nm: float = required(_GAIN_NM, "a positive switching gain")
+    phi_radps: float = required(Range(0.0, 100.0, "rad/s", low_open=True), "a positive boundary-layer width")
+    sdot_filter_hz: float = checked(50.0, _CUTOFF, "a positive cut-off frequency")
+    disturbance_observer_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
+    payload_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
+    payload_max_kg: float = checked(2.0, _PAYLOAD, "a positive bound on the payload estimate")
+    approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
+    friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
 
 
 @dataclass(frozen=True, kw_only=True)
 class FSMCGains:
-    lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
-    kf_nm: float = required(positive, "a positive fuzzy output gain (N·m)")
-    s_range_radps: float = required(positive, "a positive normalisation range of s (rad/s)")
-    sdot_range_radps2: float = required(positive, "a positive normalisation range of ṡ (rad/s²)")
-    sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
-    disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
-    payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
-    payload_max_kg: float = checked(2.0, positive, "a positive bound on the payload estimate (kg)")
-    approach_speed_radps: float = checked(0.0, non_negative, "a speed ≥ 0 (rad/s; 0 = the paper's surface)")
-    friction_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
+    lambda_per_s: float = required(_SLOPE, "a positive sliding-surface slope")
+    kf_nm: float = required(_GAIN_NM, "a positive fuzzy output gain")
+    s_range_radps: float = required(Range(0.0, 100.0, "rad/s", low_open=True), "a positive normalisation range of s")
+    sdot_range_radps2: float = required(Range(0.0, 1e6, "rad/s²", low_open=True),
+                                        "a positive normalisation range of ṡ")
+    sdot_filter_hz: float = checked(50.0, _CUTOFF, "a positive cut-off frequency")
+    disturbance_observer_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
+    payload_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
+    payload_max_kg: float = checked(2.0, _PAYLOAD, "a positive bound on the payload estimate")
+    approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
+    friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
 
 
 class _SlidingBase:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from fivebar_rt.config import ConfigError, checked, from_mapping, load_yaml, positive, required
+from fivebar_rt.config import ConfigError, Range, checked, from_mapping, load_yaml, required
 
 from .codec import DATA_TYPES, OBJECTS, PdoLayout
 
@@ -33,12 +33,13 @@ class AxisConfig:
 
     node_id: int = required(_node_id, "a CANopen node id 1..127")
     direction: int = checked(1, lambda v: v in (1, -1), "1 or -1")
-    zero_offset_rad: float = 0.0
+    zero_offset_rad: float = checked(0.0, Range(-TWO_PI, TWO_PI, "rad"), "an angle within one revolution")
 
 
 @dataclass(frozen=True)
 class PositionUnits:
-    counts_per_rev: int = required(positive, "a positive integer (position units per motor revolution)")
+    # 2**30 at most: ±1 revolution stays inside INTEGER32 (0x6064)
+    counts_per_rev: int = required(Range(16, 2**30, "units per motor revolution"), "a positive integer")
     # Multi-turn absolute encoders keep their zero over a power cycle: `run` takes the zero offsets from the
     # daemon config. Incremental (the default) need `fivebar-rt calibrate` after every power-up.
     absolute: bool = False
@@ -46,14 +47,14 @@ class PositionUnits:
 
 @dataclass(frozen=True)
 class VelocityUnits:
-    units_per_rpm: float = checked(10.0, positive, "a positive number (0x606C units per rpm; 10 = 0.1 rpm)")
+    units_per_rpm: float = checked(10.0, Range(0.0, 1e6, "0x606C units per rpm", low_open=True), "a positive number (10 = 0.1 rpm)")
 
 
 @dataclass(frozen=True)
 class TorqueUnits:
-    rated_nm: float = required(positive, "a positive torque (N·m)")
-    max_nm: float = required(positive, "a positive torque (N·m)")
-    units_per_rated: int = checked(1000, positive, "a positive integer (1000 = per mille)")
+    rated_nm: float = required(Range(0.0, 100.0, "N·m", low_open=True), "a positive torque")
+    max_nm: float = required(Range(0.0, 300.0, "N·m", low_open=True), "a positive torque (0x6072)")
+    units_per_rated: int = checked(1000, Range(1, 10000), "a positive integer (1000 = per mille)")
     check_rated_torque: bool = True     # read 0x6076 (mN·m) at set-up and compare with rated_nm
 
     def __post_init__(self):
@@ -95,10 +96,11 @@ class PdoSet:
 
 @dataclass(frozen=True)
 class HeartbeatTimes:
-    drive_producer_ms: int = required(lambda v: 1 <= v <= 65535, "1..65535 ms (0x1017 on the drive)")
-    drive_consumer_ms: int = required(lambda v: 1 <= v <= 65535, "1..65535 ms (0x1016 on the drive, watching the master)")
-    master_producer_ms: int = required(lambda v: 1 <= v <= 65535, "1..65535 ms (the master's own heartbeat)")
-    master_consumer_ms: int = required(lambda v: 1 <= v <= 65535, "1..65535 ms (master declares a drive lost)")
+    # 0x1016/0x1017 take up to 65535 ms; a silent master or drive must be noticed within a second
+    drive_producer_ms: int = required(Range(1, 500, "ms"), "a period (0x1017 on the drive)")
+    drive_consumer_ms: int = required(Range(1, 1000, "ms"), "a timeout (0x1016 on the drive, watching the master)")
+    master_producer_ms: int = required(Range(1, 500, "ms"), "a period (the master's own heartbeat)")
+    master_consumer_ms: int = required(Range(1, 1000, "ms"), "a timeout (the master declares a drive lost)")
 
     def __post_init__(self):
         if self.drive_consumer_ms < 2 * self.master_producer_ms:
@@ -125,7 +127,7 @@ class DriveProfile:
     heartbeat: HeartbeatTimes
     description: str = ""
     mode_of_operation: int = checked(10, lambda v: v in (10, 4), "10 (cyclic synchronous torque) or 4 (profile torque)")
-    mode_timeout_s: float = checked(0.5, positive, "a positive time (s) to wait for 0x6061 to follow 0x6060")
+    mode_timeout_s: float = checked(0.5, Range(0.0, 10.0, "s", low_open=True), "a time to wait for 0x6061 to follow 0x6060")
     velocity: VelocityUnits = VelocityUnits()
     startup_sdo: tuple[StartupSdo, ...] = ()
     # derived in __post_init__ / load_profile

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ..config import ConfigError, checked, from_mapping, load_yaml, non_negative, positive, required
+from ..config import ConfigError, Invalid, Range, checked, from_mapping, load_yaml, required
 
 AssemblyMode = Literal["left", "right"]
 WorkingMode = Literal["elbows-out", "elbows-in", "left-left", "right-right"]
@@ -19,32 +20,38 @@ WORKING_MODE_SIDES = {
     "right-right": (-1, -1),
 }
 
-_LENGTH = "a positive length (m)"
-_MASS = "a positive mass (kg)"
-_INERTIA = "a positive inertia (kg·m²)"
+# Ranges: a table-top five-bar (links from 1 cm to 2 m, link masses up to 20 kg); the dynamics
+# hold for any values, the ranges catch a typo's order of magnitude.
+_LINK = Range(0.01, 2.0, "m")
+_MASS = Range(0.0, 20.0, "kg", low_open=True)
+_MASS0 = Range(0.0, 20.0, "kg")
+_INERTIA = Range(0.0, 1.0, "kg·m²", low_open=True)
+_COM = Range(0.0, 2.0, "m")
+G_MAX_MPS2 = 10.0    # gravity in the robot's plane: at most all of it (the plane vertical; 9.78..9.83 on Earth)
 
 
 @dataclass(frozen=True, kw_only=True)
 class RobotParams:
-    l1_m: float = required(positive, _LENGTH)
-    l2_m: float = required(positive, _LENGTH)
-    l3_m: float = required(positive, _LENGTH)
-    l4_m: float = required(positive, _LENGTH)
-    l5_m: float = required(positive, _LENGTH)
-    m3_kg: float = required(positive, _MASS)
-    m4_kg: float = required(positive, _MASS)
-    jo2_kgm2: float = required(positive, _INERTIA)
-    jo5_kgm2: float = required(positive, _INERTIA)
-    j3_kgm2: float = required(positive, _INERTIA)
-    j4_kgm2: float = required(positive, _INERTIA)
-    lg3_m: float = required(non_negative, "a length ≥ 0 (m)")
-    lg4_m: float = required(non_negative, "a length ≥ 0 (m)")
-    m2_kg: float = checked(0.0, non_negative, "a mass ≥ 0 (kg)")
-    lg2_m: float = checked(0.0, non_negative, "a length ≥ 0 (m)")
-    m5_kg: float = checked(0.0, non_negative, "a mass ≥ 0 (kg)")
-    lg5_m: float = checked(0.0, non_negative, "a length ≥ 0 (m)")
-    payload_kg: float = checked(0.0, non_negative, "a mass ≥ 0 (kg)")
-    gravity_mps2: tuple[float, float] = (0.0, 0.0)
+    l1_m: float = required(_LINK, "a length")
+    l2_m: float = required(_LINK, "a length")
+    l3_m: float = required(_LINK, "a length")
+    l4_m: float = required(_LINK, "a length")
+    l5_m: float = required(_LINK, "a length")
+    m3_kg: float = required(_MASS, "a mass")
+    m4_kg: float = required(_MASS, "a mass")
+    jo2_kgm2: float = required(_INERTIA, "an inertia")
+    jo5_kgm2: float = required(_INERTIA, "an inertia")
+    j3_kgm2: float = required(_INERTIA, "an inertia")
+    j4_kgm2: float = required(_INERTIA, "an inertia")
+    lg3_m: float = required(_COM, "a distance along the link (at most l3_m)")
+    lg4_m: float = required(_COM, "a distance along the link (at most l4_m)")
+    m2_kg: float = checked(0.0, _MASS0, "a mass")
+    lg2_m: float = checked(0.0, _COM, "a distance along the link (at most l2_m)")
+    m5_kg: float = checked(0.0, _MASS0, "a mass")
+    lg5_m: float = checked(0.0, _COM, "a distance along the link (at most l5_m)")
+    payload_kg: float = checked(0.0, Range(0.0, 10.0, "kg"), "a point mass at the end-effector")
+    gravity_mps2: tuple[float, float] = checked(
+        (0.0, 0.0), Range(-G_MAX_MPS2, G_MAX_MPS2, "m/s²"), "gravity in the robot's plane (x, y; magnitude ≤ 10),")
     assembly_mode: AssemblyMode = "left"
     working_mode: WorkingMode = "elbows-out"
 
@@ -55,10 +62,15 @@ class RobotParams:
         total = sum(sides.values())
         for name, length in sides.items():
             if length >= total - length:
-                raise ValueError(
-                    f"geometry cannot close: {name} = {length:g} m must be shorter than "
-                    f"the sum of the other four links ({total - length:g} m)"
-                )
+                raise Invalid(name, f"geometry cannot close: {name} = {length:g} m must be shorter than "
+                                    f"the sum of the other four links ({total - length:g} m)")
+        for com, link in (("lg2_m", "l2_m"), ("lg3_m", "l3_m"), ("lg4_m", "l4_m"), ("lg5_m", "l5_m")):
+            if getattr(self, com) > getattr(self, link):
+                raise Invalid(com, f"expected a centre of mass within its link (0 to {link} = "
+                                   f"{getattr(self, link):g} m), got {getattr(self, com):g}")
+        if math.hypot(*self.gravity_mps2) > G_MAX_MPS2 * (1 + 1e-9):
+            raise Invalid("gravity_mps2", f"expected gravity of magnitude ≤ {G_MAX_MPS2} m/s², got "
+                                          f"{math.hypot(*self.gravity_mps2):g}")
 
     def scaled(self, mass_scale: float = 1.0, inertia_scale: float = 1.0, payload_kg: float | None = None):
         """A perturbed copy (model mismatch): masses and inertias scaled."""
@@ -76,19 +88,25 @@ class RobotParams:
         )
 
 
+_TORQUE = Range(0.0, 100.0, "N·m", low_open=True)   # servo motors for a table-top linkage: well below 100 N·m
+
+
 @dataclass(frozen=True, kw_only=True)
 class MotorParams:
     model: str = "Delta ECMA-C20604RS"
-    rated_torque_nm: float = required(positive, "a positive torque (N·m)")
-    peak_torque_nm: float = required(positive, "a positive torque (N·m)")
-    torque_limit_nm: float = required(positive, "a positive torque (N·m)")
-    encoder_counts_per_rev: int = required(positive, "a positive integer (counts per revolution)")
+    rated_torque_nm: float = required(_TORQUE, "a torque")
+    peak_torque_nm: float = required(_TORQUE, "a torque (at least rated_torque_nm)")
+    torque_limit_nm: float = required(_TORQUE, "a torque (at most peak_torque_nm)")
+    # 2**30 at most: ±1 revolution stays inside the drives' INTEGER32 position
+    encoder_counts_per_rev: int = required(Range(16, 2**30, "counts per revolution"), "an integer")
 
     def __post_init__(self):
         if self.peak_torque_nm < self.rated_torque_nm:
-            raise ValueError("peak_torque_nm must be at least rated_torque_nm")
+            raise Invalid("peak_torque_nm", f"expected at least rated_torque_nm ({self.rated_torque_nm:g} N·m), "
+                                            f"got {self.peak_torque_nm:g}")
         if self.torque_limit_nm > self.peak_torque_nm:
-            raise ValueError("torque_limit_nm must not exceed peak_torque_nm")
+            raise Invalid("torque_limit_nm", f"expected at most peak_torque_nm ({self.peak_torque_nm:g} N·m), "
+                                             f"got {self.torque_limit_nm:g}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -18,22 +18,25 @@ import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from ..config import checked, non_negative, positive
+from ..config import Range, checked
 from ..model import FiveBar
 from ..model import dynamics, kinematics
 
 
 @dataclass(frozen=True, kw_only=True)
 class PlantConfig:
-    mass_scale: float = checked(1.0, positive, "a positive scale factor")
-    inertia_scale: float = checked(1.0, positive, "a positive scale factor")
-    payload_kg: float = checked(0.0, non_negative, "a mass ≥ 0 (kg) at the end-effector, unknown to the controllers")
-    viscous_nms: float = checked(0.0, non_negative, "a viscous friction ≥ 0 (N·m·s/rad)")
-    coulomb_nm: float = checked(0.0, non_negative, "a Coulomb friction ≥ 0 (N·m)")
-    coulomb_smoothing_radps: float = checked(0.01, positive, "a positive speed (rad/s) over which friction changes sign")
-    disturbance_nm: float = checked(0.0, non_negative, "a disturbance amplitude ≥ 0 (N·m)")
-    disturbance_hz: float = checked(1.0, positive, "a positive disturbance frequency (Hz)")
-    max_substep_s: float = checked(0.001, positive, "a positive integration step (s)")
+    """The simulated robot's departures from the model (ranges: a plausible mismatch, not a different robot)."""
+    mass_scale: float = checked(1.0, Range(0.1, 10.0), "a scale factor")
+    inertia_scale: float = checked(1.0, Range(0.1, 10.0), "a scale factor")
+    payload_kg: float = checked(0.0, Range(0.0, 10.0, "kg"), "a mass at the end-effector, unknown to the controllers,")
+    viscous_nms: float = checked(0.0, Range(0.0, 1.0, "N·m·s/rad"), "a viscous friction")
+    coulomb_nm: float = checked(0.0, Range(0.0, 10.0, "N·m"), "a Coulomb friction")
+    coulomb_smoothing_radps: float = checked(0.01, Range(1e-4, 10.0, "rad/s"),
+                                             "a speed over which friction changes sign")
+    disturbance_nm: float = checked(0.0, Range(0.0, 10.0, "N·m"), "a disturbance amplitude")
+    disturbance_hz: float = checked(1.0, Range(0.0, 500.0, "Hz", low_open=True), "a disturbance frequency")
+    # the integration runs period / max_substep_s steps per cycle: 10 µs at least bounds that work
+    max_substep_s: float = checked(0.001, Range(1e-5, 0.01, "s"), "an integration step")
 
 
 class Forces(NamedTuple):

@@ -181,34 +181,54 @@ def add_replay(sub) -> None:
 
 # --- check-config --------------------------------------------------------------------------
 def cmd_check_config(args) -> int:
+    """Every file checked, one line each; exit 2 if any is bad. A daemon file gets `run`'s own rules."""
     from .config import load_yaml
     from .control.build import load_controllers
+    from .daemon_config import check_path, load_daemon_config
     from .model import load_robot_config
     from .scenario import load_scenario
+    from .trajectory import TrajectoryError
 
-    from .daemon_config import load_daemon_config
+    def daemon(file):
+        check_path(load_daemon_config(file))    # load runs check_daemon_config, as `run` does
 
+    # (keys any of which marks the kind, kind, loader): the first match decides, so that a file
+    # missing one of its keys is told which.
     loaders = (
-        ({"drive_profile", "bus", "axes"}, "daemon, with its robot, controllers and drive profile",
-         load_daemon_config),
+        ({"drive_profile", "bus", "axes", "loop", "trajectory", "safety"},
+         "daemon, with its robot, controllers and drive profile", daemon),
         ({"robot", "motors"}, "robot", load_robot_config),
-        ({"ctc", "smc", "fsmc"}, "controllers", load_controllers),
+        ({"ctc", "smc", "fsmc", "estimator"}, "controllers", load_controllers),
+        ({"paths", "figures", "modifiers", "offsets_m"}, "scenario matrix", _check_scenario_matrix),
         ({"name", "path"}, "scenario", load_scenario),
         ({"sets", "rules"}, "fuzzy system", _load_fuzzy),
     )
+    bad = 0
     for file in args.files:
-        data = load_yaml(file)
-        keys = set(data) if isinstance(data, dict) else set()
-        for required, kind, loader in loaders:
-            if required <= keys:
-                loader(file)
-                print(f"{file}: ok ({kind})")
-                break
-        else:
-            raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a daemon "
-                              "(drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, fsmc), "
-                              "scenario (name, path) or fuzzy (sets, rules) file")
-    return 0
+        try:
+            data = load_yaml(file)
+            keys = set(data) if isinstance(data, dict) else set()
+            for marks, kind, loader in loaders:
+                if marks & keys:
+                    loader(file)
+                    print(f"{file}: ok ({kind})")
+                    break
+            else:
+                raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a "
+                                  "daemon (drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, "
+                                  "fsmc), scenario (name, path), scenario matrix (paths, figures, modifiers) or "
+                                  "fuzzy (sets, rules) file")
+        except (ConfigError, TrajectoryError) as exc:
+            bad += 1
+            print(f"fivebar-rt: error: {exc}", file=sys.stderr)
+    return EXIT_USAGE if bad else 0
+
+
+def _check_scenario_matrix(path):
+    """Every scenario the matrix names builds (config/scenarios/paper.yaml)."""
+    from .scenario import named_scenario, scenario_names
+    for name in scenario_names(path):
+        named_scenario(name, path)
 
 
 def _load_fuzzy(path):

@@ -11,7 +11,7 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from .config import CONFIG_DIR, ConfigError, checked, from_mapping, load_yaml, positive
+from .config import CONFIG_DIR, ConfigError, Range, checked, from_mapping, load_yaml
 from .sim.plant import PlantConfig
 from .trajectory import PathConfig
 
@@ -31,9 +31,10 @@ class ScenarioConfig:
     description: str = ""
     path: PathConfig
     start: StartConfig = StartConfig()
-    dt_s: float = checked(0.001, positive, "a positive control period (s)")
-    duration_s: float = checked(4.0, positive, "a positive duration (s)")
-    singularity_margin: float = checked(0.3, positive, "a positive |sin| margin")
+    # the simulation holds every cycle in memory: (duration_s / dt_s) rows, 6 M at most
+    dt_s: float = checked(0.001, Range(1e-4, 0.01, "s"), "a control period")
+    duration_s: float = checked(4.0, Range(0.0, 600.0, "s", low_open=True), "a positive duration")
+    singularity_margin: float = checked(0.3, Range(0.0, 1.0, "|sin|", low_open=True), "a positive margin")
     plant: PlantConfig = PlantConfig()
 
 

@@ -26,10 +26,10 @@ class TrajectoryError(ValueError):
     """A path that cannot run: it leaves the workspace or nears a singularity."""
 
 
-# The robot reaches at most l2 + l3 (0.5 m shipped); points and sizes beyond a few metres are typos.
+# The robot reaches at most l2 + l3 (0.5 m shipped, 4 m with the longest links); beyond 10 m is a typo.
 # Whether a path is reachable is `check_workspace`'s job (exit 4 with the time and the point).
-_POINT = Range(-5.0, 5.0, "m")
-_SIZE = Range(0.0, 2.0, "m", low_open=True)
+_POINT = Range(-10.0, 10.0, "m")
+_SIZE = Range(0.0, 10.0, "m", low_open=True)
 MAX_TABLE_CYCLES = 1 << 16   # SampledTrajectory rows (≈ 400 bytes each, 26 MB locked at most): 65 s at 1 kHz
 
 

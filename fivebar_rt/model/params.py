@@ -69,7 +69,7 @@ class RobotParams:
                 raise Invalid(com, f"expected a centre of mass within its link (0 to {link} = "
                                    f"{getattr(self, link):g} m), got {getattr(self, com):g}")
         if math.hypot(*self.gravity_mps2) > G_MAX_MPS2 * (1 + 1e-9):
-            raise Invalid("gravity_mps2", f"expected gravity of magnitude ≤ {G_MAX_MPS2} m/s², got "
+            raise Invalid("gravity_mps2", f"expected gravity of magnitude ≤ {G_MAX_MPS2:g} m/s², got "
                                           f"{math.hypot(*self.gravity_mps2):g}")
 
     def scaled(self, mass_scale: float = 1.0, inertia_scale: float = 1.0, payload_kg: float | None = None):

@@ -1,4 +1,5 @@
 # One gain set per controller, used for every scenario (the paper's claim is that
+# Ranges (units, bounds) and the rules tying these keys to the others: docs/config.md.
 # the fuzzy SMC needs no retuning across path, speed, start and sampling time).
 default: fsmc
 

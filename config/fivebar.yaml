@@ -1,5 +1,6 @@
 # fivebar-rt daemon configuration (`fivebar-rt run --config config/fivebar.yaml`).
-# Relative paths are relative to this file.
+# Relative paths are relative to this file. Every key's range and the rules between keys:
+# docs/config.md (`fivebar-rt check-config FILE` applies them, as `run` does).
 robot: robot.yaml
 controllers: controllers.yaml
 fuzzy: fuzzy.yaml               # the fuzzy SMC's sets and rules
@@ -16,9 +17,9 @@ axes:
   motor5: {node_id: 2, direction: 1, zero_offset_rad: 1.3962634015954636}   # position 0 = th5 80°
 
 loop:
-  rate_hz: 1000.0
+  rate_hz: 1000.0                # 100..4000 Hz, and one cycle's frames must fit the TPDO wait (≤ 1165 Hz here)
   tpdo_wait_fraction: 0.6        # wait for both TPDOs until this fraction of the period after SYNC
-  rt_priority: 80                # SCHED_FIFO priority (needs CAP_SYS_NICE)
+  rt_priority: 80                # SCHED_FIFO priority 1..99 or null (needs CAP_SYS_NICE)
   cpus: [1]                      # CPU affinity of the real-time process
   lock_memory: true              # mlockall (needs CAP_IPC_LOCK)
   boot_timeout_s: 3.0
@@ -30,17 +31,18 @@ trajectory:
   singularity_margin: 0.3        # the path is refused if it comes closer
 
 safety:
-  th2_limits_deg: [40.0, 200.0]
+  th2_limits_deg: [40.0, 200.0]  # within one revolution, around operator.reference_posture_deg
   th5_limits_deg: [-20.0, 140.0]
-  following_error_m: 0.005       # while tracking
+  following_error_m: 0.005       # while tracking (at most 0.05 m)
   approach_following_error_m: 0.02
   singularity_margin: 0.15       # stop if the linkage comes this close while moving
-  tpdo_missing_cycles: 3
+  tpdo_missing_cycles: 3         # ≤ 20 ms at the loop rate
   encoder_jump_rad: 0.05         # per cycle: 50 rad/s at 1 kHz is not a real motion
   overrun_streak: 5              # consecutive slow cycles that used ≥ half a period of CPU are a fault;
                                  # late wakes and preemption (host pauses) are counted only: heartbeats
                                  # and the TPDO checks catch a stalled loop
-  stop_timeout_cycles: 100
+  stop_timeout_cycles: 100       # ≤ 2 s at the loop rate
+  torque_saturation_s: 0.5       # a torque held at the limit this long while tracking: TORQUE_SATURATION stop
 
 log:
   path: null                     # MCAP file; null: no log. strftime fields: /var/log/fivebar_rt/run-%Y%m%d-%H%M%S.mcap

@@ -1,4 +1,5 @@
 # Five-bar robot of the seed paper (Table 1) and its motors.
+# Ranges (units, bounds) and the rules tying these keys to the others: docs/config.md.
 # Absolute link angles th2..th5 as in DESIGN.md §3; O2 = (0, 0), O5 = (l1, 0).
 robot:
   l1_m: 0.310            # base: distance between the two motor axes
@@ -29,5 +30,5 @@ motors:
   model: Delta ECMA-C20604RS   # 400 W
   rated_torque_nm: 1.27
   peak_torque_nm: 3.82         # nameplate: 3.82 N·m instantaneous
-  torque_limit_nm: 3.8         # the controller never commands more
+  torque_limit_nm: 3.8         # the controller never commands more (≤ the drive profile's max_nm ≤ peak)
   encoder_counts_per_rev: 131072   # 17-bit

@@ -190,7 +190,11 @@ def cmd_check_config(args) -> int:
     from .trajectory import TrajectoryError
 
     def daemon(file):
-        check_path(load_daemon_config(file))    # load runs check_daemon_config, as `run` does
+        config = load_daemon_config(file)       # runs check_daemon_config, as `run` does
+        try:
+            check_path(config)
+        except TrajectoryError as exc:          # `run` refuses it with exit 4 before the drives are touched
+            raise ConfigError(file, "trajectory.path", str(exc)) from None
 
     # (keys any of which marks the kind, kind, loader): the first match decides, so that a file
     # missing one of its keys is told which.
@@ -218,7 +222,7 @@ def cmd_check_config(args) -> int:
                                   "daemon (drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, "
                                   "fsmc), scenario (name, path), scenario matrix (paths, figures, modifiers) or "
                                   "fuzzy (sets, rules) file")
-        except (ConfigError, TrajectoryError) as exc:
+        except ConfigError as exc:
             bad += 1
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
     return EXIT_USAGE if bad else 0

@@ -86,7 +86,26 @@ def test_daemon_config_with_one_value_replaced(tmp_path_factory, data, value):
     try:
         load_daemon_config(target)
     except ConfigError as exc:
-        assert str(exc).startswith(str(target)) or str(exc).startswith(str(CONFIG_DIR.parent))
+        # A value in the daemon file is blamed on the daemon file, even when it names another file
+        # (Hypothesis found `robot: '0'` reported as ".../0: cannot read file"); one bounded line.
+        assert str(exc).startswith(f"{target}: "), str(exc)
+        assert "\n" not in str(exc) and len(str(exc)) < 700
+
+
+def test_a_referenced_file_that_cannot_be_read_names_the_referencing_file_and_key(tmp_path):
+    """What Hypothesis found on main: `robot: '0'` gave ".../config/0: cannot read file"."""
+    import pytest
+    for key, name in (("robot", "0"), ("controllers", "robt.yaml"), ("fuzzy", "."), ("drive_profile", "nope.yaml")):
+        data = yaml.safe_load((CONFIG_DIR / "fivebar.yaml").read_text())
+        for ref in ("robot", "controllers", "fuzzy"):
+            data[ref] = str(CONFIG_DIR / data[ref])
+        data["drive_profile"] = str((CONFIG_DIR / data["drive_profile"]).resolve())
+        data[key] = name
+        target = tmp_path / f"{key}.yaml"
+        target.write_text(yaml.safe_dump(data))
+        with pytest.raises(ConfigError) as err:
+            load_daemon_config(target)
+        assert str(err.value).startswith(f"{target}: {key}: {name!r}: cannot read file ("), str(err.value)
 
 
 def test_garbage_bytes_are_a_config_error(tmp_path):

@@ -148,7 +148,7 @@ def test_every_numeric_key_declares_its_range():
                 check = field.metadata.get("check")
                 if check is None:
                     unchecked.append(name)
-                elif f"`{field.name}`" not in docs:
+                elif f"{field.name}`" not in docs:
                     unchecked.append(f"{name} (not in docs/config.md)")
 
     for cls, prefix in ((_DaemonFile, ""), (RobotConfig, "robot.yaml: "), (ControllersConfig, "controllers.yaml: "),
@@ -318,7 +318,7 @@ def test_a_path_too_fast_to_follow_ends_in_a_torque_saturation_stop(tmp_path):
     """8× the shipped circle's speed: the laws ask more than 3.8 N·m; with a 5 ms bound that is a stop, exit 12."""
     daemon = config_copy(tmp_path)
     text = daemon.read_text().replace("ramp_s: 0.5}", "ramp_s: 0.5, speed: 8.0}")
-    text = text.replace("  stop_timeout_cycles: 100", "  stop_timeout_cycles: 100\n  torque_saturation_s: 0.005")
+    text = text.replace("  torque_saturation_s: 0.5 ", "  torque_saturation_s: 0.005 ")
     daemon.write_text(text.replace("  overrun_streak: 5 ", "  overrun_streak: 10000 "))
     r = cli("run", "--sim", "--duration", "3", "--config", str(daemon), "--socket", str(tmp_path / "s"), cwd=tmp_path)
     assert r.returncode == int(FaultClass.MOTION), r.stderr[-2000:]

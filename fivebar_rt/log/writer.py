@@ -111,9 +111,9 @@ class LogSettings:
     flush_interval_s: float = checked(1.0, positive, "a positive interval (s)")
     rotate_mb: float | None = checked(None, _opt_positive, "a positive file size (MB, 1e6 bytes) or null")
     rotate_s: float | None = checked(None, _opt_positive, "a positive duration (s) or null")
-    capacity: int = checked(16384, lambda v: v >= 16, "at least 16 records")
+    capacity: int = checked(16384, lambda v: 16 <= v <= 1 << 18, "16..262144 records (the ring: 256 B each, locked)")
     compression: Literal["zstd", "lz4", "none"] = "zstd"
-    chunk_kib: int = checked(1024, lambda v: v >= 16, "at least 16 KiB")
+    chunk_kib: int = checked(1024, lambda v: 16 <= v <= 1 << 16, "16..65536 KiB (held in memory until written)")
     fsync: bool = False
     scene_hz: float = checked(20.0, lambda v: v >= 0, "a rate ≥ 0 (Hz) for /fivebar/scene; 0: no scene channel")
 

@@ -77,7 +77,7 @@ class SafetyConfig:
     tpdo_missing_cycles: int = checked(3, Range(1, 1000, "cycles"), "a count (≤ 20 ms at the loop rate)")
     encoder_jump_rad: float = checked(0.05, Range(0.0, 1.0, "rad", low_open=True),
                                       "an angle per cycle (≤ 6000 rpm at the loop rate)")
-    overrun_streak: int = checked(5, Range(1, 10000, "cycles"), "a count of consecutive slow cycles")
+    overrun_streak: int = checked(5, Range(1, 10**6, "cycles"), "a count of consecutive slow cycles")
     stop_timeout_cycles: int = checked(100, Range(1, 100000, "cycles"), "a count (≤ 2 s at the loop rate)")
     # 0.5 s: a tracking transient saturates for tens of ms (the shipped runs: 0 cycles); the motor's peak
     # torque (3× rated) is allowed for seconds, so half a second stops a blocked or overloaded arm well before

@@ -324,3 +324,14 @@ def test_a_path_too_fast_to_follow_ends_in_a_torque_saturation_stop(tmp_path):
     assert r.returncode == int(FaultClass.MOTION), r.stderr[-2000:]
     assert "stopped: TORQUE_SATURATION: torque held at the limit while tracking" in r.stdout
     assert "at the limit for 5 cycles (safety.torque_saturation_s = 0.005 s)" in r.stdout
+
+
+def test_a_fuzzy_system_with_too_many_sets_is_refused():
+    """Its fast path tabulates a grid that grows with the square of the set count (16 sets: refused)."""
+    from fivebar_rt.control.fuzzy import MAX_SETS, FuzzySystem
+    n = MAX_SETS + 1
+    labels = [f"S{i}" for i in range(n)]
+    data = {"sets": {label: -1.0 + 2.0 * i / (n - 1) for i, label in enumerate(labels)},
+            "rules": {label: [labels[0]] * n for label in labels}}
+    with pytest.raises(ConfigError, match=r"f\.yaml: sets: expected 2\.\.15 sets, got 16"):
+        FuzzySystem.from_mapping(data, "f.yaml")

@@ -229,7 +229,7 @@ DELETE = object()
         (("sets", "NB"), -1.5, "f.yaml: sets.NB: expected the first peak at -1"),
         (("sets", "PB"), 0.9, "f.yaml: sets.PB: expected the last peak at 1"),
         (("sets", "PM"), "2/3", "f.yaml: sets.PM: expected a number"),
-        (("sets",), {"ZE": 0.0}, "f.yaml: sets: expected at least 2 sets"),
+        (("sets",), {"ZE": 0.0}, "f.yaml: sets: expected 2..15 sets"),
         (("conjunction",), "product", "f.yaml: conjunction: expected one of 'min'"),
         (("defuzzification",), "mom", "f.yaml: defuzzification: expected one of 'centroid'"),
         (("aggregation",), DELETE, "f.yaml: aggregation: missing key"),

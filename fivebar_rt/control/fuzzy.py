@@ -194,10 +194,13 @@ def _interval_integrals(clip_left, clip_right, clip_both):
     return area, moment - 0.5 * overlap
 
 
+MAX_SETS = 15   # the paper uses 7; a fuzzy controller rarely more than 11
+
+
 def _sets_problem(labels: tuple[str, ...], peaks: tuple[float, ...]) -> tuple[str, str] | None:
     """(key, expectation) for the first thing wrong with the sets, or None."""
-    if len(labels) < 2:
-        return "sets", f"expected at least 2 sets, got {len(labels)}"
+    if not 2 <= len(labels) <= MAX_SETS:   # the fast path's surface grows with the square of the count
+        return "sets", f"expected 2..{MAX_SETS} sets, got {len(labels)}"
     if len(set(labels)) != len(labels) or len(peaks) != len(labels):
         return "sets", "expected one peak per distinct label"
     if peaks[0] != -1.0:

@@ -332,6 +332,7 @@ def test_a_fuzzy_system_with_too_many_sets_is_refused():
     n = MAX_SETS + 1
     labels = [f"S{i}" for i in range(n)]
     data = {"sets": {label: -1.0 + 2.0 * i / (n - 1) for i, label in enumerate(labels)},
-            "rules": {label: [labels[0]] * n for label in labels}}
+            "rules": {label: [labels[0]] * n for label in labels},
+            "conjunction": "min", "implication": "min", "aggregation": "max", "defuzzification": "centroid"}
     with pytest.raises(ConfigError, match=r"f\.yaml: sets: expected 2\.\.15 sets, got 16"):
         FuzzySystem.from_mapping(data, "f.yaml")

@@ -273,10 +273,6 @@ def test_billion_laughs_is_refused_within_a_memory_limit(tmp_path):
 
 
 # --- torque saturation ----------------------------------------------------------------------------
-class _Feedback:
-    axes = ()
-
-
 def _links():
     from fivebar_rt.model import FiveBar
     robot = FiveBar.table1()
@@ -289,7 +285,7 @@ def test_torque_held_at_the_limit_while_tracking_is_a_fault_after_torque_saturat
     th2, th5 = math.radians(100), math.radians(80)
 
     def check(tau2, tau5=0.0):
-        return guard.check(_Feedback, th2, th5, links, links.px, links.py, tau2, tau5, 0)
+        return guard.check((), th2, th5, links, links.px, links.py, tau2, tau5, 0)
 
     assert all(check(3.8) is None for _ in range(200))          # approach: not counted
     guard.set_tracking(True)
@@ -307,10 +303,10 @@ def test_the_saturation_check_allocates_nothing():
     links = _links()
     th2, th5 = math.radians(100), math.radians(80)
     for _ in range(300):                                         # warm-up (specialisation allocates)
-        guard.check(_Feedback, th2, th5, links, links.px, links.py, 3.8, -3.8, 0)
+        guard.check((), th2, th5, links, links.px, links.py, 3.8, -3.8, 0)
     blocks = sys.getallocatedblocks()
     for _ in range(1000):
-        guard.check(_Feedback, th2, th5, links, links.px, links.py, 3.8, -3.8, 0)
+        guard.check((), th2, th5, links, links.px, links.py, 3.8, -3.8, 0)
     assert sys.getallocatedblocks() - blocks < 20
 
 

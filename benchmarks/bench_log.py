@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from fivebar_rt.log import CYCLE_FIELDS, CYCLE_SIZE, LogWriter, Phase, phase_flags, read_log  # noqa: E402
 from fivebar_rt.log.record import CDR_HEADER, CYCLE_STRUCT  # noqa: E402
-from fivebar_rt.log.writer import LogSettings, McapSink  # noqa: E402
+from fivebar_rt.log.sink import LogSettings, McapSink  # noqa: E402
 
 NAMES = [n for n, _ in CYCLE_FIELDS]
 RATE = 1000.0

@@ -22,7 +22,9 @@ from .record import (
     phase_of,
     unpack_cycle,
 )
-from .writer import DirectLogWriter, LogError, LogSettings, LogWriter, part_path
+from .direct import DirectLogWriter
+from .sink import LogError, LogSettings, part_path
+from .writer import LogWriter
 
 __all__ = [
     "CYCLE_FIELDS", "CYCLE_FIELD_NAMES", "CYCLE_INDEX", "CYCLE_SIZE", "CYCLE_TOPIC", "CYCLE_UNITS",

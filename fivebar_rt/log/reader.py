@@ -34,7 +34,7 @@ from .record import (
     numpy_dtype,
     parse_ros2msg,
 )
-from .writer import LogError, part_path
+from .sink import LogError, part_path
 
 MAGIC = b"\x89MCAP0\r\n"
 _OPS = {1: "header", 2: "footer", 3: "schema", 4: "channel", 5: "message", 6: "chunk",

@@ -1,0 +1,330 @@
+"""The MCAP sink: encodes finished records into MCAP files (flushing, rotation,
+finalising), and the `log:` settings both writers share.
+
+Used by the logger process (logger.py) and by `DirectLogWriter` (direct.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import enum
+import math
+import os
+import socket
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+from ..config import ConfigError, checked, from_mapping, positive
+from .record import (
+    CYCLE_INDEX,
+    CYCLE_OFFSETS,
+    CYCLE_SCHEMA,
+    CYCLE_SCHEMA_NAME,
+    CYCLE_TOPIC,
+    EVENT_SCHEMA,
+    EVENT_SCHEMA_NAME,
+    EVENT_TOPIC,
+    FORMAT,
+    encode_event,
+)
+from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
+
+def _field_reader(*names: str) -> struct.Struct:
+    """Unpacks the named float64 fields (in record order) from one CDR cycle record."""
+    fmt, at = "<", 0
+    for name in names:
+        offset = CYCLE_OFFSETS[CYCLE_INDEX[name]]
+        fmt += "x" * (offset - at) + "d"
+        at = offset + 8
+    return struct.Struct(fmt)
+
+
+_SCENE_FIELDS = _field_reader("th2", "th5", "x_ref", "y_ref")
+
+
+def _package_version() -> str:
+    try:
+        from .. import __version__  # absent if the editable install maps fivebar_rt as a namespace
+
+        return __version__
+    except ImportError:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return version("fivebar_rt")
+        except PackageNotFoundError:
+            return "unknown"
+
+
+__version__ = _package_version()
+
+
+class LogError(Exception):
+    """A log file or the logger could not do its job; the message names the file."""
+
+
+# ------------------------------------------------------------------ settings
+
+def _opt_positive(value) -> bool:
+    return value is None or value > 0
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    """The `log:` section of a daemon config (all keys optional)."""
+
+    flush_interval_s: float = checked(1.0, positive, "a positive interval (s)")
+    rotate_mb: float | None = checked(None, _opt_positive, "a positive file size (MB, 1e6 bytes) or null")
+    rotate_s: float | None = checked(None, _opt_positive, "a positive duration (s) or null")
+    capacity: int = checked(16384, lambda v: v >= 16, "at least 16 records")
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    chunk_kib: int = checked(1024, lambda v: v >= 16, "at least 16 KiB")
+    fsync: bool = False
+    scene_hz: float = checked(20.0, lambda v: v >= 0, "a rate ≥ 0 (Hz) for /fivebar/scene; 0: no scene channel")
+
+    @classmethod
+    def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
+        return from_mapping(cls, {} if data is None else data, source, key)
+
+
+def part_path(path: str | os.PathLike, part: int) -> Path:
+    """File name of rotated part `part`: run.mcap, run.001.mcap, run.002.mcap, ..."""
+    path = Path(path)
+    if part == 0:
+        return path
+    suffix = path.suffix or ""
+    stem = path.name[: len(path.name) - len(suffix)] if suffix else path.name
+    return path.with_name(f"{stem}.{part:03d}{suffix}")
+
+
+def plain(value: Any, key: str = "config"):
+    """A resolved configuration (dataclasses, mapping proxies, tuples, enums,
+    paths, numpy values) as plain YAML-safe data; other objects become their repr."""
+    if value is None or isinstance(value, bool):
+        return value
+    for kind in (int, float, str):  # also their subclasses (np.float64, IntEnum...) as the base type
+        if isinstance(value, kind) and not isinstance(value, enum.Enum):
+            return kind(value)
+    if isinstance(value, enum.Enum):
+        return plain(value.value, key)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name), f"{key}.{f.name}") for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): plain(v, f"{key}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v, f"{key}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, (set, frozenset)):
+        return [plain(v, f"{key}[]") for v in sorted(value, key=repr)]
+    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars
+    if callable(tolist):
+        return plain(tolist(), key)
+    # anything else (a callable, a handle): keep a readable trace rather than refuse to log
+    return f"<{type(value).__name__}> {value!r}"
+
+
+def config_yaml(config: Mapping | Any) -> bytes:
+    import yaml
+
+    return yaml.safe_dump(plain(config), sort_keys=False, allow_unicode=True).encode("utf-8")
+
+
+def checked_settings(owner: str, rate_hz, **settings) -> LogSettings:
+    """Both writers' arguments, checked alike: ConfigError naming the writer and the argument."""
+    if not (isinstance(rate_hz, (int, float)) and rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ConfigError(owner, "rate_hz", f"expected a positive rate (Hz), got {rate_hz!r}")
+    return LogSettings.from_mapping(settings, owner, "")
+
+
+
+# ---------------------------------------------------------------------- sink
+
+class McapSink:
+    """Encodes records into MCAP files: flushing, rotation, finalising.
+
+    Used by the logger process and by `DirectLogWriter`; not thread-safe.
+    `cycle()` takes the finished CDR bytes of one cycle record.
+    """
+
+    def __init__(self, path, *, config_yaml: bytes, metadata: Mapping[str, str], rate_hz: float,
+                 settings: LogSettings, run_id: str, overwrite: bool = False, linkage=None):
+        self.base = Path(path)
+        # (Geometry, assembly sign): draw /fivebar/scene every `_scene_every` cycles from the records' angles
+        self.linkage = linkage if settings.scene_hz > 0 else None
+        self._scene_every = max(1, round(rate_hz / settings.scene_hz)) if self.linkage else 0
+        self.settings = settings
+        self.config_yaml = config_yaml
+        self.user_metadata = {str(k): str(v) for k, v in metadata.items()}
+        self.rate_hz = float(rate_hz)
+        self.run_id = run_id
+        self.overwrite = overwrite
+        self.part = -1
+        self.paths: list[Path] = []
+        self.origin_ns: int | None = None  # Unix ns at t = 0 (estimated at the first record)
+        self.cycles_total = 0
+        self.events_total = 0
+        self._writer = None
+        self._file = None
+        self._next_flush = 0.0
+        self._dirty = False
+
+    # -- files
+    def open(self) -> None:
+        if not self.base.parent.is_dir():
+            raise LogError(f"{self.base}: directory {self.base.parent} does not exist")
+        if not self.overwrite:
+            for p in (self.base, part_path(self.base, 1)):
+                if p.exists():
+                    raise LogError(f"{p}: file exists; a log is never overwritten: choose another path or move the old run away")
+        else:  # stale parts of an earlier run with the same name would look like ours
+            k = 1
+            while part_path(self.base, k).exists():
+                part_path(self.base, k).unlink()
+                k += 1
+        self._open_part()
+
+    def _open_part(self) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.part += 1
+        path = part_path(self.base, self.part)
+        try:
+            self._file = open(path, "wb" if self.overwrite or self.part > 0 else "xb")
+        except OSError as exc:
+            raise LogError(f"{path}: cannot create log file ({exc.strerror or exc})") from None
+        self.paths.append(path)
+        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                       "none": CompressionType.NONE}[self.settings.compression]
+        w = Writer(self._file, chunk_size=self.settings.chunk_kib * 1024, compression=compression)
+        w.start(profile="", library=f"fivebar_rt/{__version__}")
+        sid = w.register_schema(CYCLE_SCHEMA_NAME, "ros2msg", CYCLE_SCHEMA.encode())
+        self.cycle_channel = w.register_channel(CYCLE_TOPIC, "cdr", sid)
+        sid = w.register_schema(EVENT_SCHEMA_NAME, "ros2msg", EVENT_SCHEMA.encode())
+        self.event_channel = w.register_channel(EVENT_TOPIC, "cdr", sid)
+        if self.linkage:
+            sid = w.register_schema(SCENE_SCHEMA_NAME, "jsonschema", SCENE_SCHEMA)
+            self.scene_channel = w.register_channel(SCENE_TOPIC, "json", sid)
+            self._scenes = 0
+        now = time.time_ns()
+        meta = {
+            "version": __version__,
+            "host": socket.gethostname(),
+            "start_time": datetime.datetime.fromtimestamp(now / 1e9, datetime.timezone.utc).isoformat(),
+        }
+        meta.update(self.user_metadata)
+        meta.update({
+            "format": FORMAT,
+            "rate_hz": repr(self.rate_hz),
+            "run_id": self.run_id,
+            "part": str(self.part),
+            "base_name": self.base.name,
+            "start_time_unix_ns": str(now),
+            "flush_interval_s": repr(self.settings.flush_interval_s),
+            "compression": self.settings.compression,
+        })
+        w.add_metadata("fivebar_rt", meta)
+        w.add_attachment(create_time=now, log_time=now, name="config.yaml",
+                         media_type="application/yaml", data=self.config_yaml)
+        self._writer = w
+        self._file.flush()
+        self._part_cycles = 0
+        self._part_events = 0
+        self._part_first = None  # (cycle, t)
+        self._part_last = None
+        self._part_opened = time.monotonic()
+        self._next_flush = time.monotonic() + self.settings.flush_interval_s
+        self._dirty = False
+        self._rotate_due = False
+
+    def _close_part(self, reason: str, dropped: int) -> None:
+        w, self._writer = self._writer, None
+        if w is None:
+            return
+        w.flush()
+        first, last = self._part_first, self._part_last
+        w.add_metadata("fivebar_rt.end", {
+            "reason": reason,
+            "cycles": str(self._part_cycles),
+            "events": str(self._part_events),
+            "first_cycle": "" if first is None else str(first[0]),
+            "last_cycle": "" if last is None else str(last[0]),
+            "t_first": "" if first is None else repr(first[1]),
+            "t_last": "" if last is None else repr(last[1]),
+            "dropped_total": str(dropped),
+            "time_origin_unix_ns": "" if self.origin_ns is None else str(self.origin_ns),
+            "end_time_unix_ns": str(time.time_ns()),
+        })
+        w.finish()
+        self._sync()
+        self._file.close()
+        self._file = None
+
+    def _sync(self) -> None:
+        self._file.flush()
+        if self.settings.fsync:
+            os.fsync(self._file.fileno())
+
+    # -- records
+    def _log_time(self, t: float) -> int:
+        finite = math.isfinite(t)
+        if self.origin_ns is None:
+            self.origin_ns = time.time_ns() - (int(round(t * 1e9)) if finite else 0)
+        ns = self.origin_ns + int(round(t * 1e9)) if finite else self.origin_ns
+        return max(ns, 0)
+
+    def cycle(self, data: bytes, cycle: int, t: float, dropped: int = 0) -> None:
+        limit = self.settings.rotate_mb
+        if limit is not None and not (self._part_cycles & 255) and self._file.tell() >= limit * 1e6:
+            self._rotate_due = True  # the file grows a chunk at a time: look every 256 records
+        if self._part_first is not None and (
+            self._rotate_due or (self.settings.rotate_s is not None
+                                 and t - self._part_first[1] >= self.settings.rotate_s)
+        ):
+            self._close_part("rotated", dropped)
+            self._open_part()
+        ns = self._log_time(t)
+        self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
+        if self._scene_every and cycle % self._scene_every == 0:
+            self._scene(data, ns)
+        if self._part_first is None:
+            self._part_first = (cycle, t)
+        self._part_last = (cycle, t)
+        self._part_cycles += 1
+        self.cycles_total += 1
+        self._dirty = True
+
+    def _scene(self, data: bytes, ns: int) -> None:
+        th2, th5, x_ref, y_ref = _SCENE_FIELDS.unpack_from(data, 0)
+        points = linkage_points(*self.linkage, th2, th5)
+        if points is not None:
+            self._writer.add_message(self.scene_channel, ns, scene_update(ns, points, x_ref, y_ref), ns,
+                                     self._scenes & 0xFFFFFFFF)
+            self._scenes += 1
+
+    def event(self, cycle: int, t: float, kind: str, text: str, code: int = 0) -> None:
+        ns = self._log_time(t)
+        self._writer.add_message(self.event_channel, ns, encode_event(cycle, t, kind, text, code), ns,
+                                 self.events_total & 0xFFFFFFFF)
+        self._part_events += 1
+        self.events_total += 1
+        self._dirty = True
+
+    def maybe_flush(self, now: float) -> None:
+        """Write the chunk in progress if the flush interval has passed; the
+        size limit for rotation is checked here (the file grows by chunks)."""
+        if now >= self._next_flush:
+            self._next_flush = now + self.settings.flush_interval_s
+            if self._dirty and self._writer is not None:
+                self._writer.flush()
+                self._sync()
+                self._dirty = False
+                limit = self.settings.rotate_mb
+                if limit is not None and self._file.tell() >= limit * 1e6:
+                    self._rotate_due = True
+
+    def close(self, reason: str = "closed", dropped: int = 0) -> None:
+        self._close_part(reason, dropped)

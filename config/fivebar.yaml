@@ -48,6 +48,7 @@ log:
   rotate_mb: null                # start a new part (run.001.mcap, ...) past this size (MB); null: never
   rotate_s: null                 # ... or past this much logged time (s); null: never
   scene_hz: 20.0                 # /fivebar/scene (the linkage for Foxglove's 3D panel) rate; 0: none
+  on_failure: stop               # logger dead or disk full: stop (LOG_FAILED, exit 15); continue: track unlogged
 
 sim:                             # only for `run --sim` and `simdrive`: the simulated robot
   plant: {}                      # e.g. {mass_scale: 1.2, inertia_scale: 1.2, coulomb_nm: 0.05}

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from .config import ConfigError, checked, from_mapping, load_yaml, positive, required
 from .control.build import ControllerName, ControllersConfig, load_controllers
@@ -50,6 +50,9 @@ class TrajectoryConfig:
 class LogConfig(LogSettings):
     """`log:`: the file (strftime fields allowed; null: no log) and the writer's settings."""
     path: str | None = None
+    # The logger died or cannot write (disk full, file size limit): stop safely (LOG_FAILED, exit 15),
+    # or keep tracking unlogged with an event and the LOG_OVERFLOW flag.
+    on_failure: Literal["stop", "continue"] = "stop"
 
     def writer_settings(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(LogSettings)}

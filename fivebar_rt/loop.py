@@ -50,6 +50,7 @@ _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
 STATE_NAMES = {Phase.NONE: "enabling", Phase.APPROACH: "approach", Phase.TRACK: "track", Phase.STOP: "stopping"}
+LOG_CHECK_S = 0.1                  # the logger's liveness is looked at this often (death noticed within 1 s)
 STATUS_WINDOW_CYCLES = 1000        # `status` percentiles: the last second at 1 kHz (≈ 50 µs to compute)
 
 
@@ -94,7 +95,7 @@ class Daemon:
         self.stop_unconfirmed = False
         self.cycle = 0
         self.phase_start_cycle = 0
-        self.motion_start_cycle = None   # first approach cycle: cycle 0 of the log
+        self.motion_start_cycle = None   # first approach cycle (the log's cycle 0 is the first SYNC)
         self.track_start_cycle = 0       # t = 0 of the log (planned when the approach starts)
         self.approach_cycles = 0
         self.stop_started_cycle = self.stop_done_cycle = None
@@ -107,6 +108,8 @@ class Daemon:
             max(1, min(round(0.1 * config.loop.rate_hz), int(watchdog_s / 4 * config.loop.rate_hz)))
         self.watchdog_due = 0
         self.ready_sent = False
+        self.log_check_every = max(1, round(LOG_CHECK_S * config.loop.rate_hz))   # logger alive? (non-blocking)
+        self.log_check_due = 0
         if server is not None:                   # first calls allocate and import (≈ 10 ms): not in the loop
             self.stats.recent_summary(STATUS_WINDOW_CYCLES)
             warm = TimingStats(self.period_s, capacity=4)
@@ -135,6 +138,8 @@ class Daemon:
                 if self.watchdog_every and self.cycle >= self.watchdog_due and self.stats.overrun_streak == 0:
                     notify.watchdog()                  # only from a loop whose cycles are on time
                     self.watchdog_due = self.cycle + self.watchdog_every
+                if self.log is not None and self.cycle >= self.log_check_due:
+                    self._check_log()
                 if self.phase == Phase.NONE:
                     if self.master.enabled():
                         self._begin_approach()
@@ -199,7 +204,7 @@ class Daemon:
         # TPDO checks catch a loop that stalls.
         own_work = time.thread_time_ns() - woke_cpu_ns > self.clock.period_ns // 2
         self.slow_streak = self.slow_streak + 1 if overrun == "slow_cycle" and own_work else 0
-        if self.log is not None and self.motion_start_cycle is not None:   # one record to the logger
+        if self.log is not None:                                   # one record to the logger, from the first SYNC
             handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
             if overrun is not None:
@@ -265,6 +270,19 @@ class Daemon:
             return True
         return False
 
+    def _check_log(self) -> None:
+        """A logger that died or cannot write: a safe stop (LOG_FAILED), or with log.on_failure: continue
+        an event and tracking on; from then on each record counts as lost (and carries LOG_OVERFLOW)."""
+        self.log_check_due = self.cycle + self.log_check_every
+        problem = self.log.check()
+        if problem is None:
+            return
+        if self.config.log.on_failure == "stop":
+            self.guard.detail = problem
+            self._on_fault(Fault.LOG_FAILED)
+        else:
+            self._event("fault", f"log failed, tracking continues unlogged (log.on_failure: continue): {problem}")
+
     def _on_fault(self, fault: Fault) -> None:
         if self.fault is None:
             self.fault = fault
@@ -329,7 +347,7 @@ class Daemon:
             "bus_frames": {"tpdo": fb.tpdo, "late": fb.late, "malformed": fb.malformed, "unknown": fb.unknown},
             "fault": fault, "stop_request": self.stop_request,
             "calibration": self.calibration_note,
-            "log": None if self.log is None else {"dropped": self.log.dropped},
+            "log": None if self.log is None else self.log.counts(),   # dropped, lost, failed, ...
             "socket": None if self.server is None else {
                 "path": self.server.path, "requests": self.server.requests, "errors": self.server.errors,
                 "busiest_us": self.server.busiest_ns / 1e3},
@@ -354,7 +372,9 @@ class Daemon:
         else:
             x = y = x_ref = y_ref = math.nan
         wake_late_us = wake_late_ns / 1e3
-        return (self.cycle - self.motion_start_cycle, (self.cycle - self.track_start_cycle) * self.period_s,
+        # t: s from the path's start; NaN while enabling (the approach, hence t = 0, is not planned yet)
+        t = math.nan if self.motion_start_cycle is None else (self.cycle - self.track_start_cycle) * self.period_s
+        return (self.cycle, t,
                 th2, th5, step.state.w2, step.state.w5, ref.th2, ref.th5, ref.w2, ref.w5, ref.a2, ref.a5,
                 x, y, x_ref, y_ref, tau2, tau5, axis2.torque_actual_nm, axis5.torque_actual_nm,
                 out.s2, out.s5, out.sdot2, out.sdot5, axis2.statusword, axis5.statusword,
@@ -370,10 +390,9 @@ class Daemon:
     def _event(self, kind: str, text: str, code: int = 0) -> None:
         if self.log is not None:
             if self.motion_start_cycle is None:   # before the approach is planned: no log time yet
-                self.log.event(0, math.nan, kind, text, code)
+                self.log.event(self.cycle, math.nan, kind, text, code)
             else:
-                self.log.event(self.cycle - self.motion_start_cycle,
-                               (self.cycle - self.track_start_cycle) * self.period_s, kind, text, code)
+                self.log.event(self.cycle, (self.cycle - self.track_start_cycle) * self.period_s, kind, text, code)
         if kind == "state" or kind == "fault":
             notify.status(text)                # `systemctl status` shows the phase (no-op outside systemd)
         self.out(f"fivebar-rt: {text}")
@@ -428,7 +447,7 @@ class Daemon:
         fb = self.master.feedback
         lines.append(f"bus: {fb.tpdo} TPDOs, {fb.malformed} malformed and {fb.unknown} unknown frames ignored")
         if self.log is not None:
-            lines.append(f"log: {self.log.dropped} records dropped")
+            lines.append(f"log: {self.log.summary_text()}")
         return "\n".join(lines)
 
 

@@ -147,8 +147,12 @@ def load_log(paths: Sequence[str | os.PathLike], fields: Sequence[str] | None = 
             raise LogError(f"{p}: is a directory, not an MCAP log")
     if len(paths) == 1:
         parts = log_parts(paths[0])
-        return read_log(parts if len(parts) > 1 else paths[0], fields=fields)
-    return read_log(paths, fields=fields)
+        log = read_log(parts if len(parts) > 1 else paths[0], fields=fields)
+    else:
+        log = read_log(paths, fields=fields)
+    if len(log) == 0:   # a file cut before its first chunk, like one cut inside its header: nothing to replay
+        raise LogError(f"{log.salvage.path}: no cycle recoverable: {log.salvage.text}")
+    return log
 
 
 def _period_s(log: Log) -> float | None:
@@ -235,6 +239,7 @@ class LogSummary:
     saturated_all_pct: float              # every cycle
     metrics: TrackingMetrics | None = None    # `simulate`'s table over the tracking phase
     notes: list[str] = field(default_factory=list)
+    ending: str = ""                      # how the run ended (run_ending)
 
     @property
     def faults(self) -> list:
@@ -243,6 +248,31 @@ class LogSummary:
     @property
     def state_changes(self) -> list:
         return [e for e in self.events if e.kind == "state"]
+
+
+def run_ending(log: Log) -> str:
+    """How the run ended: clean stop, fault with its reason, killed, or not finalised — from the
+    file's end record (written by the logger) and the daemon's fault and stop events."""
+    rep = log.salvage
+    if not rep.finalised:
+        return ("not finalised: the file was never closed (logger killed, machine down or disk full); "
+                f"{rep.cycles} cycles recovered")
+    reason = rep.end_reason
+    if reason == "producer died":
+        return ("killed: the daemon died mid-run without closing the log (fivebar_rt.end reason: producer died); "
+                "its logger finalised the file")
+    if reason == "SIGTERM":
+        return "cut short: the logger was sent SIGTERM before the daemon closed the log"
+    if reason == "rotated":
+        return "this part ends at a rotation: the run goes on in the next part (give all parts)"
+    if reason not in (None, "closed"):
+        return f"cut short: the logger ended the file itself ({reason})"
+    faults = [e for e in log.events if e.kind == "fault"]
+    if faults:
+        e = faults[0]
+        return f"fault: {e.text}" + (f" (exit code {e.code})" if e.code else "")
+    stops = [e.text[len("stopping: "):] for e in log.events if e.kind == "state" and e.text.startswith("stopping: ")]
+    return f"clean stop: {stops[-1]}" if stops else "clean stop: the writer closed the log"
 
 
 def summarize(log: Log) -> LogSummary:
@@ -284,12 +314,14 @@ def summarize(log: Log) -> LogSummary:
         except (ValueError, IndexError) as exc:   # a window with too few cycles
             notes.append(f"converged-window metrics not computed ({exc})")
     meta = dict(log.metadata.get("fivebar_rt", {}))
+    finite = np.nonzero(np.isfinite(t))[0]   # the daemon's enable cycles have no path time (NaN)
+    t_first, t_last = (float(t[finite[0]]), float(t[finite[-1]])) if len(finite) else (None, None)
     return LogSummary(
         salvage=str(log.salvage), paths=list(log.paths), meta=meta, period_s=period, cycles=n,
         first_cycle=int(cycle[0]) if n else None, last_cycle=int(cycle[-1]) if n else None,
         gaps=int(np.count_nonzero(bad)), missing_cycles=int(np.sum(step[bad & (step > 1)] - 1)),
-        t_first=float(t[0]) if n else None, t_last=float(t[-1]) if n else None,
-        duration_s=n * period if period is not None else (float(t[-1] - t[0]) if n else None),
+        t_first=t_first, t_last=t_last,
+        duration_s=n * period if period is not None else (t_last - t_first if t_first is not None else None),
         phases={p.name.lower(): int(np.count_nonzero(phase == int(p))) for p in Phase},
         overruns_late_wake=bit(Flag.OVERRUN_LATE_WAKE), overruns_slow_cycle=bit(Flag.OVERRUN_SLOW_CYCLE),
         late_by_a_period=late, tpdo_missing=(bit(Flag.TPDO_MISSING_2), bit(Flag.TPDO_MISSING_5)),
@@ -305,7 +337,7 @@ def summarize(log: Log) -> LogSummary:
         variation_nm_per_s=(_variation_per_s(tau2[track], tt), _variation_per_s(tau5[track], tt)),
         saturated_pct=float(100.0 * np.mean(sat_any[track])) if len(tt) else math.nan,
         saturated_all_pct=float(100.0 * np.mean(sat_any)) if n else math.nan,
-        metrics=metrics, notes=notes,
+        metrics=metrics, notes=notes, ending=run_ending(log),
     )
 
 
@@ -319,12 +351,14 @@ def summary_text(s: LogSummary, max_events: int = 20) -> str:
     who = ", ".join(f"{k} {m[k]}" for k in ("controller", "scenario", "version", "host", "start_time") if k in m)
     rate = f"{1.0 / s.period_s:g} Hz" if s.period_s else "rate unknown"
     lines.append(f"run: {who or 'no metadata'}; {rate}")
+    if s.ending:
+        lines.append(f"ended: {s.ending}")
     if s.cycles == 0:
         lines.append("cycles: 0 (nothing to summarise)")
         return "\n".join(lines)
     phases = ", ".join(f"{k} {v}" for k, v in s.phases.items() if v)
     lines.append(f"duration: {_f(s.duration_s, '{:.3f}')} s, {s.cycles} cycles ({s.first_cycle} .. {s.last_cycle}), "
-                 f"t = {s.t_first:.3f} .. {s.t_last:.3f} s; phases: {phases}")
+                 f"t = {_f(s.t_first, '{:.3f}')} .. {_f(s.t_last, '{:.3f}')} s; phases: {phases}")
     lines.append(f"gaps in cycle: {s.gaps} ({s.missing_cycles} cycles missing)")
     lines.append(f"overruns (flags): {s.overruns_late_wake} late wake, {s.overruns_slow_cycle} slow cycle; "
                  f"woke ≥ 1 period late (wake_late_us): {s.late_by_a_period}; TPDO missing: "
@@ -513,21 +547,27 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     logged2, logged5 = log["tau2"][:n].tolist(), log["tau5"][:n].tolist()
     is_moving = moving.tolist()
 
-    switch = 0               # cycle index at which the tracked path starts (t = 0)
+    start = 0                # index of the first approach cycle (the enable cycles before it: nothing computed)
+    switch = 0               # index at which the tracked path starts (t = 0)
     if config.kind == "daemon":
-        if phase[0] != int(Phase.APPROACH):
-            raise LogError(f"{log.paths[0]}: the first cycle is in phase {Phase(int(phase[0])).name}, "
-                           "not APPROACH: not a daemon run from its first cycle")
+        first_move = np.nonzero(phase != int(Phase.NONE))[0]
+        start = int(first_move[0]) if len(first_move) else n
+        if start == n or phase[start] != int(Phase.APPROACH):
+            what = "no cycle after enabling" if start == n else f"phase {Phase(int(phase[start])).name}"
+            raise LogError(f"{log.paths[0]}: the first cycle after enabling is {what}, not APPROACH: "
+                           "not a daemon run from its first cycle")
+        # The daemon plans the approach from the angles of the last enable cycle (logs written before
+        # the enable phase was logged start at the approach: its own angles, checked below).
+        before = start - 1 if start else 0
         approach = approach_path(robot, path, SimpleNamespace(trajectory=SimpleNamespace(
-            approach_speed_mps=config.approach_speed_mps)), th2[0], th5[0])
-        logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
+            approach_speed_mps=config.approach_speed_mps)), th2[before], th5[before])
+        logged_start = (float(log["x_ref"][start]), float(log["y_ref"][start]))
         if tuple(approach.config.start_m) != logged_start and all(map(math.isfinite, logged_start)):
-            # The daemon plans the approach from the angles of the enable cycle before cycle 0
-            # (not logged); the first approach reference is exactly that start point.
+            # the first approach reference is exactly the start point the daemon planned from
             approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
-            notes.append("approach start taken from the logged reference of cycle 0 (the motors moved between "
-                         "the enable cycle the daemon planned from and cycle 0)")
-        switch = math.ceil(approach.duration_s / period)
+            notes.append(f"approach start taken from the logged reference of cycle {int(cycle[start])} (the "
+                         "motors moved between the enable cycle the daemon planned from and the approach)")
+        switch = start + math.ceil(approach.duration_s / period)
         step.reset(JointTrajectory(robot, approach))
         logged_track = np.nonzero(phase == int(Phase.TRACK))[0]
         if len(logged_track) and int(logged_track[0]) != switch:
@@ -541,11 +581,11 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     started = time.perf_counter()
     k = 0
     try:
-        for k in range(n):
+        for k in range(start, n):
             if k == switch and switch:
                 step.trajectory = track_path          # filters keep their state (as the daemon)
             if is_moving[k]:
-                t = (k - switch) * period if k >= switch else k * period
+                t = (k - switch) * period if k >= switch else (k - start) * period
                 out = compute(t, th2[k], th5[k])
                 out2[k], out5[k], sat[k] = out.tau2, out.tau5, step.saturated
                 applied(logged2[k], logged5[k])

@@ -30,6 +30,7 @@ class FaultClass(enum.IntEnum):
     MOTION = 12          # joint limit, following error, singularity margin, encoder jump
     TIMING = 13          # overrun streak: the loop cannot keep its deadline
     ESTOP = 14           # operator emergency stop
+    LOG = 15             # the logger died or cannot write (log.on_failure: stop)
 
 
 class Fault(enum.Enum):
@@ -46,6 +47,7 @@ class Fault(enum.Enum):
     BAD_TORQUE = (FaultClass.MOTION, "the control law produced a non-finite torque")
     OVERRUN_STREAK = (FaultClass.TIMING, "too many consecutive slow cycles: the loop cannot keep its deadline")
     ESTOP = (FaultClass.ESTOP, "operator emergency stop")
+    LOG_FAILED = (FaultClass.LOG, "the logger stopped writing: every cycle logged is part of the contract")
 
     @property
     def fault_class(self) -> FaultClass:

@@ -76,6 +76,21 @@ class DirectLogWriter:
     def healthy(self) -> bool:
         return self._started and not self._closed
 
+    def check(self) -> str | None:
+        return None   # writes in the caller's thread: a failure raises there
+
+    @property
+    def failure(self) -> str | None:
+        return None
+
+    def counts(self) -> dict:
+        n = self._sink.cycles_total
+        return {"cycles": n, "written": n, "on_disk": self._sink.durable_cycles, "pending": 0, "dropped": 0,
+                "lost": 0, "failed": None, "in_file": None}
+
+    def summary_text(self) -> str:
+        return "0 records dropped"
+
     def close(self) -> None:
         if self._closed or not self._started:
             self._closed = True

@@ -20,6 +20,7 @@ from .ring import (
     CLOSED,
     CYC_T,
     DROPPED,
+    DURABLE,
     EVT,
     EVT_TAG,
     EVT_TEXT_MAX,
@@ -48,6 +49,7 @@ def main() -> None:
     """Entry point of the logger process: parameters arrive pickled on stdin."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # past RLIMIT_FSIZE: an EFBIG error to report, not a silent death
     term = []
     signal.signal(signal.SIGTERM, lambda *_: term.append(time.monotonic()))
     params = pickle.load(sys.stdin.buffer)
@@ -112,6 +114,7 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
                     r += 1
                 hdr[R] = r
                 hdr[WRITTEN] = sink.cycles_total
+                hdr[DURABLE] = sink.durable_cycles
                 if sink.part != hdr[PART]:
                     hdr[PART] = sink.part
                 now = time.monotonic()
@@ -122,6 +125,7 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
                 break  # everything up to stop_at is written
             now = time.monotonic()
             sink.maybe_flush(now)
+            hdr[DURABLE] = sink.durable_cycles
             # The producer publishes its last index before the flag, and a dead
             # producer writes no more: in each case hdr[W] read now is final.
             # After a SIGTERM the producer may still be writing: stop there anyway.
@@ -137,12 +141,13 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
     except BaseException as exc:  # disk full, ...: report, leave a salvageable file
         set_error(buf, hdr, f"{sink.paths[-1] if sink.paths else params['path']}: logger failed: "
                              f"{type(exc).__name__}: {exc}")
+        hdr[DURABLE] = sink.durable_cycles
         hdr[STATE] = FAILED
         try:
             sink.close(f"error: {type(exc).__name__}", int(hdr[DROPPED]))
         except BaseException:
             pass
         return
-    hdr[WRITTEN] = sink.cycles_total
+    hdr[WRITTEN] = hdr[DURABLE] = sink.cycles_total
     hdr[PART] = sink.part
     hdr[STATE] = FINISHED

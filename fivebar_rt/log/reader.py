@@ -92,8 +92,10 @@ class SalvageReport:
 
     @property
     def text(self) -> str:
-        span = "" if self.t_first is None else f" up to t={self.t_last:.3f} s"
-        if self.ok:
+        span = "" if self.t_last is None else f" up to t={self.t_last:.3f} s"
+        if self.ok and self.end_reason not in (None, "closed", "rotated"):   # the logger closed it: the run was cut short
+            head = f"complete file, run cut short ({self.end_reason}): {self.cycles} cycles{span}"
+        elif self.ok:
             head = f"complete: {self.cycles} cycles{span}"
         elif self.finalised:
             head = f"finalised but damaged: recovered {self.cycles} cycles{span}"
@@ -251,6 +253,7 @@ class LogReader:
         self._other_messages = 0
         self._framed = None
         self._missing: list[str] = []
+        self._summary_channels(buf, size)
         saw_header = False
         pos = 8
         while pos < size:
@@ -307,6 +310,34 @@ class LogReader:
             rep.problems.append("no MCAP header record")
         self._flush_pending()
         return self._finish(rep)
+
+    def _summary_channels(self, buf, size: int) -> None:
+        """Schemas and channels from the summary section of a finalised file, before the data is
+        walked: the writer puts them only in the first chunk, and a damaged first chunk must not
+        cost the cycles of every later one. A summary that does not parse is ignored."""
+        foot = size - 8 - 29   # footer record: opcode, length 20, summary start, summary offset start, CRC
+        if foot < 8 or bytes(buf[size - 8:size]) != MAGIC or buf[foot] != 2 or _U64.unpack_from(buf, foot + 1)[0] != 20:
+            return
+        (pos,) = _U64.unpack_from(buf, foot + 9)
+        if not 8 < pos < foot:
+            return
+        found = []
+        try:
+            while pos < foot:
+                op, length = _REC.unpack_from(buf, pos)
+                end = pos + 9 + length
+                if end > foot:
+                    raise _Bad("record beyond the footer")
+                if op in (3, 4):
+                    found.append((op, pos + 9, end))
+                pos = end
+        except (_Bad, struct.error):
+            return
+        for op, start, end in sorted(found, key=lambda item: item[0]):   # schemas before channels
+            try:
+                self._inner(op, buf, start, end)
+            except (_Bad, struct.error, UnicodeDecodeError, ValueError):
+                pass
 
     def _lost(self, start: int, end: int, text: str) -> None:
         self._rep.discarded_bytes += max(0, end - start)
@@ -545,7 +576,7 @@ class LogReader:
         rep.events = len(self._events)
         names = cycles.dtype.names
         if rep.cycles and "t" in names:
-            rep.t_first, rep.t_last = float(cycles["t"][0]), float(cycles["t"][-1])
+            rep.t_first, rep.t_last = _t_span(cycles["t"])
         if rep.cycles > 1 and "cycle" in names:
             step = np.diff(cycles["cycle"].astype(np.int64))
             bad = step != 1
@@ -564,6 +595,12 @@ class LogReader:
         if self.strict and not rep.ok:
             raise LogError(str(rep))
         return Log([str(self.path)], cycles, self._events, self._metadata, self._attachments, rep, [rep])
+
+
+def _t_span(t: np.ndarray) -> tuple[float | None, float | None]:
+    """First and last finite t (the daemon's enable cycles have none: t = NaN)."""
+    finite = np.nonzero(np.isfinite(t))[0]
+    return (float(t[finite[0]]), float(t[finite[-1]])) if len(finite) else (None, None)
 
 
 def log_parts(path: str | os.PathLike) -> list[Path]:
@@ -626,7 +663,7 @@ def _join(logs: list[Log]) -> Log:
     events = [e for log in logs for e in log.events]
     rep.events = len(events)
     if rep.cycles and "t" in cycles.dtype.names:
-        rep.t_first, rep.t_last = float(cycles["t"][0]), float(cycles["t"][-1])
+        rep.t_first, rep.t_last = _t_span(cycles["t"])
     if rep.cycles > 1 and "cycle" in cycles.dtype.names:
         step = np.diff(cycles["cycle"].astype(np.int64))
         bad = step != 1

@@ -29,6 +29,7 @@ STATE = 24       # consumer: STARTING / RUNNING / FINISHED / FAILED
 WRITTEN = 25     # consumer: cycle records written to the file
 PART = 26        # consumer: current part number
 ERRLEN = 27      # consumer: bytes of error text at ERR_OFF
+DURABLE = 28     # consumer: cycle records in chunks handed to the OS (what survives the logger's death)
 ERR_OFF = 256
 ERR_MAX = 768
 HEADER_BYTES = 1024

@@ -45,6 +45,9 @@ def _field_reader(*names: str) -> struct.Struct:
 _SCENE_FIELDS = _field_reader("th2", "th5", "x_ref", "y_ref")
 
 
+_MESSAGE_OVERHEAD = 31  # an MCAP message record around its data: opcode, length, channel, sequence, 2 times
+
+
 def _package_version() -> str:
     try:
         from .. import __version__  # absent if the editable install maps fivebar_rt as a namespace
@@ -164,9 +167,11 @@ class McapSink:
         self.overwrite = overwrite
         self.part = -1
         self.paths: list[Path] = []
-        self.origin_ns: int | None = None  # Unix ns at t = 0 (estimated at the first record)
+        self.origin_ns: int | None = None  # Unix ns at t = 0 (estimated at the first record with a finite t)
+        self._clock_ns: int | None = None  # Unix ns at cycle 0 (estimated at the first record)
         self.cycles_total = 0
         self.events_total = 0
+        self.durable_cycles = 0  # cycles in chunks handed to the OS: what a kill of this process leaves
         self._writer = None
         self._file = None
         self._next_flush = 0.0
@@ -199,7 +204,8 @@ class McapSink:
         self.paths.append(path)
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[self.settings.compression]
-        w = Writer(self._file, chunk_size=self.settings.chunk_kib * 1024, compression=compression)
+        # Chunks are cut here (_add), not by the mcap writer, so the sink knows which cycles are on disk.
+        w = Writer(self._file, chunk_size=1 << 62, compression=compression)
         w.start(profile="", library=f"fivebar_rt/{__version__}")
         sid = w.register_schema(CYCLE_SCHEMA_NAME, "ros2msg", CYCLE_SCHEMA.encode())
         self.cycle_channel = w.register_channel(CYCLE_TOPIC, "cdr", sid)
@@ -234,10 +240,12 @@ class McapSink:
         self._part_cycles = 0
         self._part_events = 0
         self._part_first = None  # (cycle, t)
+        self._part_t0 = None
         self._part_last = None
         self._part_opened = time.monotonic()
         self._next_flush = time.monotonic() + self.settings.flush_interval_s
         self._dirty = False
+        self._chunk_bytes = 0
         self._rotate_due = False
 
     def _close_part(self, reason: str, dropped: int) -> None:
@@ -245,6 +253,7 @@ class McapSink:
         if w is None:
             return
         w.flush()
+        self.durable_cycles = self.cycles_total
         first, last = self._part_first, self._part_last
         w.add_metadata("fivebar_rt.end", {
             "reason": reason,
@@ -269,11 +278,19 @@ class McapSink:
             os.fsync(self._file.fileno())
 
     # -- records
-    def _log_time(self, t: float) -> int:
-        finite = math.isfinite(t)
-        if self.origin_ns is None:
-            self.origin_ns = time.time_ns() - (int(round(t * 1e9)) if finite else 0)
-        ns = self.origin_ns + int(round(t * 1e9)) if finite else self.origin_ns
+    def _log_time(self, t: float, cycle: int) -> int:
+        """Unix ns of a record. The daemon's cycles before the approach (t = NaN: no path time yet)
+        are placed by their cycle number on the clock of the first record; t = 0 is fixed at the
+        first record with a finite t, on that same clock, so log times never go backwards."""
+        period_ns = 1e9 / self.rate_hz
+        if self._clock_ns is None:   # Unix ns of cycle 0, estimated once
+            self._clock_ns = time.time_ns() - int(round(cycle * period_ns))
+        if math.isfinite(t):
+            if self.origin_ns is None:
+                self.origin_ns = self._clock_ns + int(round(cycle * period_ns - t * 1e9))
+            ns = self.origin_ns + int(round(t * 1e9))
+        else:
+            ns = self._clock_ns + int(round(cycle * period_ns))
         return max(ns, 0)
 
     def cycle(self, data: bytes, cycle: int, t: float, dropped: int = 0) -> None:
@@ -281,37 +298,52 @@ class McapSink:
         if limit is not None and not (self._part_cycles & 255) and self._file.tell() >= limit * 1e6:
             self._rotate_due = True  # the file grows a chunk at a time: look every 256 records
         if self._part_first is not None and (
-            self._rotate_due or (self.settings.rotate_s is not None
-                                 and t - self._part_first[1] >= self.settings.rotate_s)
+            self._rotate_due or (self.settings.rotate_s is not None and self._part_t0 is not None
+                                 and t - self._part_t0 >= self.settings.rotate_s)
         ):
             self._close_part("rotated", dropped)
             self._open_part()
-        ns = self._log_time(t)
+        ns = self._log_time(t, cycle)
         self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
+        self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
         if self._scene_every and cycle % self._scene_every == 0:
             self._scene(data, ns)
         if self._part_first is None:
             self._part_first = (cycle, t)
+        if self._part_t0 is None and math.isfinite(t):
+            self._part_t0 = t   # rotation by duration counts from the part's first finite t
         self._part_last = (cycle, t)
         self._part_cycles += 1
         self.cycles_total += 1
         self._dirty = True
+        if self._chunk_bytes > self.settings.chunk_kib * 1024:
+            self._flush_chunk()
+
+    def _flush_chunk(self) -> None:
+        """Write the chunk in progress and hand it to the OS: from here on its cycles survive a kill."""
+        self._writer.flush()
+        self.durable_cycles = self.cycles_total
+        self._chunk_bytes = 0
 
     def _scene(self, data: bytes, ns: int) -> None:
         th2, th5, x_ref, y_ref = _SCENE_FIELDS.unpack_from(data, 0)
         points = linkage_points(*self.linkage, th2, th5)
         if points is not None:
-            self._writer.add_message(self.scene_channel, ns, scene_update(ns, points, x_ref, y_ref), ns,
-                                     self._scenes & 0xFFFFFFFF)
+            scene = scene_update(ns, points, x_ref, y_ref)
+            self._writer.add_message(self.scene_channel, ns, scene, ns, self._scenes & 0xFFFFFFFF)
+            self._chunk_bytes += _MESSAGE_OVERHEAD + len(scene)
             self._scenes += 1
 
     def event(self, cycle: int, t: float, kind: str, text: str, code: int = 0) -> None:
-        ns = self._log_time(t)
-        self._writer.add_message(self.event_channel, ns, encode_event(cycle, t, kind, text, code), ns,
-                                 self.events_total & 0xFFFFFFFF)
+        ns = self._log_time(t, cycle)
+        data = encode_event(cycle, t, kind, text, code)
+        self._writer.add_message(self.event_channel, ns, data, ns, self.events_total & 0xFFFFFFFF)
         self._part_events += 1
         self.events_total += 1
         self._dirty = True
+        self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
+        if self._chunk_bytes > self.settings.chunk_kib * 1024:
+            self._flush_chunk()
 
     def maybe_flush(self, now: float) -> None:
         """Write the chunk in progress if the flush interval has passed; the
@@ -319,7 +351,7 @@ class McapSink:
         if now >= self._next_flush:
             self._next_flush = now + self.settings.flush_interval_s
             if self._dirty and self._writer is not None:
-                self._writer.flush()
+                self._flush_chunk()
                 self._sync()
                 self._dirty = False
                 limit = self.settings.rotate_mb

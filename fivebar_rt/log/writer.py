@@ -24,6 +24,7 @@ import atexit
 import dataclasses
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import time
@@ -37,6 +38,7 @@ from .ring import (
     CDR_TAG,
     CLOSED,
     DROPPED,
+    DURABLE,
     EVT,
     FINISHED,
     HEADER_BYTES,
@@ -47,6 +49,7 @@ from .ring import (
     STATE,
     R,
     W,
+    WRITTEN,
     read_error,
     slot_event,
 )
@@ -85,10 +88,15 @@ class LogWriter:
         self._w = 0
         self._dropped = 0
         self._unreported = 0
+        self._offered = 0          # cycle records handed to write_cycle, dropped ones included
+        self._cycles_dropped = 0
+        self._failure: str | None = None   # why the logger stopped mid-run (check())
+        self._in_file: int | None = None   # after close() of a failed run: cycles read back from the file
         self._shm = None
         self._proc = None
         self._closed = False
         self._part = 0
+        self._on_disk = self._written = 0
         self._pack = CYCLE_STRUCT.pack_into
         self._error: str | None = None
         self._hdr = _dummy_header()  # so that write_cycle before start() reaches _drop()
@@ -105,7 +113,11 @@ class LogWriter:
         if not self.overwrite and self.path.exists():
             raise LogError(f"{self.path}: file exists; a log is never overwritten: choose another path or move the old run away")
         size = HEADER_BYTES + self._capacity * SLOT
-        shm = shared_memory.SharedMemory(create=True, size=size)
+        try:
+            shm = shared_memory.SharedMemory(create=True, size=size)
+        except OSError as exc:   # /dev/shm full, a file-size limit below the ring's size
+            raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in /dev/shm): "
+                           f"{exc.strerror or exc}") from None
         self._shm = shm
         buf = shm.buf
         step = 1 << 20
@@ -165,15 +177,16 @@ class LogWriter:
         Returns False if the ring was full and the record was dropped (counted).
         `block=True` (offline use only) waits for space instead of dropping."""
         w = self._w
+        self._offered += 1
         # The logger's read index lives on a cache line the other core writes: read it only when the
         # last value seen says the ring is full (once per lap), not every cycle.
         if w - self._r >= self._cap and w - self._read_index() >= self._cap:
             if not block:
-                return self._drop()
+                return self._drop_cycle()
             self._wait_for_space(1)
         if self._unreported:
             if not self._report_drops(values):
-                return self._drop()
+                return self._drop_cycle()
             w = self._w
         self._pack(self._buf, self._base + (w % self._cap) * SLOT, CDR_TAG, *values)
         w += 1
@@ -205,6 +218,10 @@ class LogWriter:
         self._unreported += 1
         self._hdr[DROPPED] = self._dropped
         return False
+
+    def _drop_cycle(self) -> bool:
+        self._cycles_dropped += 1
+        return self._drop()
 
     def _report_drops(self, values) -> bool:
         """Before the first record after an overflow: one log_overflow event."""
@@ -253,8 +270,61 @@ class LogWriter:
 
     def healthy(self) -> bool:
         """True while the logger process runs (poll it at a low rate, not per cycle)."""
-        return (self._shm is not None and not self._closed and self._hdr[STATE] == RUNNING
-                and self._proc.poll() is None)
+        return (self._shm is not None and not self._closed and self._failure is None
+                and self._hdr[STATE] == RUNNING and self._proc.poll() is None)
+
+    def check(self) -> str | None:
+        """None while the logger runs; the first call after it died or failed (disk full, file
+        size limit, path gone) returns why, once. From then on every record counts as dropped.
+
+        Non-blocking (a waitpid with WNOHANG and two header reads, a few µs): call it from the loop
+        at a low cadence (the daemon: every 100 ms), never per cycle."""
+        if self._failure is not None or self._shm is None or self._closed:
+            return None
+        code = self._proc.poll()
+        if code is None and self._hdr[STATE] == RUNNING:
+            return None
+        reason = self._read_error()
+        if not reason:
+            if code is not None and code < 0:
+                try:
+                    how = f"killed by {signal.Signals(-code).name}"
+                except ValueError:
+                    how = f"killed by signal {-code}"
+            else:
+                how = f"exited with code {code}" if code is not None else "stopped writing"
+            reason = f"{self.path}: logger process (pid {self._proc.pid}) {how}"
+        self._failure = reason
+        self._cap = 0   # the slow path of write_cycle/event: each record dropped and counted
+        return reason
+
+    @property
+    def failure(self) -> str | None:
+        """Why the logger stopped before the end of the run (after check() found it), or None."""
+        return self._failure
+
+    def counts(self) -> dict:
+        """What was logged and lost so far, in cycle records. `on_disk`: cycles in chunks the logger
+        handed to the OS (they survive its death); `lost`: once the logger failed, every cycle offered
+        and not on disk (in the ring, in the chunk being built, dropped); before that, the dropped ones.
+        After close() of a failed run, `in_file` is what reading the file back found."""
+        live = self._shm is not None
+        on_disk = int(self._hdr[DURABLE]) if live else self._on_disk
+        failed = self._failure or self._error
+        return {"cycles": self._offered, "written": int(self._hdr[WRITTEN]) if live else self._written,
+                "on_disk": on_disk, "pending": self.pending, "dropped": self._dropped,
+                "lost": self._offered - (self._in_file if self._in_file is not None else on_disk)
+                if failed else self._cycles_dropped,
+                "failed": failed, "in_file": self._in_file}
+
+    def summary_text(self) -> str:
+        """The `log:` line of the daemon's summary."""
+        c = self.counts()
+        text = f"{c['dropped']} records dropped"
+        if c["failed"]:
+            text = (f"FAILED: {c['failed']}; {c['cycles'] - c['lost']} of {c['cycles']} cycles in the file, "
+                    f"{c['lost']} lost; " + text)
+        return text
 
     @property
     def logger_pid(self) -> int | None:
@@ -287,10 +357,27 @@ class LogWriter:
             err = self._read_error()
             problem = err or (f"logger process ended without finalising (exit code {proc.returncode}); "
                               "file needs salvage")
-        self._error = problem
+        self._error = problem = self._failure or problem
+        self._on_disk, self._written = int(self._hdr[DURABLE]), int(self._hdr[WRITTEN])
         self._teardown()
         if problem:
-            raise LogError(problem if problem.startswith(str(self.path)) else f"{self.path}: {problem}")
+            self._in_file = self._cycles_in_files()
+            counted = "" if self._in_file is None else (
+                f"; {self._in_file} of {self._offered} cycles in the file (read back), "
+                f"{self._offered - self._in_file} lost")
+            raise LogError((problem if problem.startswith(str(self.path)) else f"{self.path}: {problem}") + counted)
+
+    def _cycles_in_files(self) -> int | None:
+        """After a failure: the cycle records the run's files really hold (salvage read, off the loop)."""
+        from .reader import read_log
+
+        total = 0
+        for path in self.paths:
+            try:
+                total += len(read_log(path, fields=("cycle",)))
+            except LogError:   # nothing recoverable in this part
+                pass
+        return total
 
     def _teardown(self, kill: bool = False) -> None:
         if self._proc is not None and kill and self._proc.poll() is None:

@@ -151,7 +151,7 @@ def load_log(paths: Sequence[str | os.PathLike], fields: Sequence[str] | None = 
     else:
         log = read_log(paths, fields=fields)
     if len(log) == 0:   # a file cut before its first chunk, like one cut inside its header: nothing to replay
-        raise LogError(f"{log.salvage.path}: no cycle recoverable: {log.salvage.text}")
+        raise LogError(f"{log.salvage.path}: no cycle data recoverable: {log.salvage.text}")
     return log
 
 

@@ -84,14 +84,45 @@ def test_truncated_files_recover_complete_chunks(good, tmp_path, cut):
         read_log(path, strict=True)
 
 
+def _summary_start(data: bytes) -> int:
+    """Where the summary section begins: the footer (last 37 bytes before the magic) says."""
+    foot = len(data) - 8 - 29
+    assert data[foot] == 2 and data[-8:] == MAGIC
+    return int.from_bytes(data[foot + 9:foot + 17], "little")
+
+
 def test_a_cut_that_loses_only_the_summary_keeps_every_cycle(good, tmp_path):
     _, data, ref = good
     path = tmp_path / "nosummary.mcap"
-    # the summary section starts after the DataEnd record; cut just before it
-    path.write_bytes(data[: int(len(data) * 0.999)])
+    start = _summary_start(data)
+    assert len(data) - start > 1000   # a real summary (chunk indexes, statistics) is cut away
+    path.write_bytes(data[:start])
     log = read_log(path)
-    assert len(log) >= N - 2000 // 1  # at most the last chunk
-    _consistent(log, ref)
+    assert not log.salvage.finalised
+    assert np.array_equal(_consistent(log, ref), np.arange(N))   # every cycle, nothing else lost
+    assert len(log.events) == 2
+
+
+def test_a_damaged_first_chunk_costs_that_chunk_only(good, tmp_path):
+    """The writer puts schemas and channels only in the first chunk: the summary section's copies
+    let the later chunks be read (before, one flipped byte there lost every cycle)."""
+    from mcap.reader import make_reader
+
+    _, data, ref = good
+    with open(ref.paths[0], "rb") as f:     # the stock reader's view of the first chunk
+        reader = make_reader(f)
+        first = reader.get_summary().chunk_indexes[0]
+        in_first = sum(1 for _, channel, m in reader.iter_messages(topics=["/fivebar/cycle"])
+                       if first.message_start_time <= m.log_time <= first.message_end_time)
+    assert 0 < in_first < N // 5
+    buf = bytearray(data)
+    buf[first.chunk_start_offset + first.chunk_length // 2] ^= 0x01
+    path = tmp_path / "flipped.mcap"
+    path.write_bytes(bytes(buf))
+    log = read_log(path)
+    assert log.salvage.finalised and log.salvage.bad_chunks == 1
+    assert np.array_equal(_consistent(log, ref), np.arange(in_first, N))
+    assert "damaged chunk" in log.salvage.text
 
 
 def test_hole_in_the_middle_resyncs_on_the_next_chunk(good, tmp_path):

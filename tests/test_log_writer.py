@@ -256,12 +256,24 @@ def test_logger_killed_makes_close_raise_and_the_file_salvages(tmp_path):
     w = LogWriter(path, CONFIG, {}, 1000.0, flush_interval_s=0.05)
     w.start()
     write_all(w, rows[:1000], block=True)
-    time.sleep(0.3)  # several flush intervals
-    os.kill(w.logger_pid, signal.SIGKILL)
-    w._proc.wait(5)
-    assert not w.healthy()
-    with pytest.raises(LogError, match="salvage"):
+    deadline = time.monotonic() + 60   # wait for the state (all 1000 flushed to the OS), not for a time
+    while w.counts()["on_disk"] < 1000 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert w.counts()["on_disk"] == 1000
+    pid = w.logger_pid
+    assert w.check() is None
+    os.kill(pid, signal.SIGKILL)
+    w._proc.wait(30)
+    reason = w.check()
+    assert reason == f"{path}: logger process (pid {pid}) killed by SIGKILL"
+    assert w.check() is None and not w.healthy()           # reported once
+    assert write_all(w, rows[1000:]) == 0                   # from now on each record is counted as lost
+    c = w.counts()
+    assert (c["cycles"], c["on_disk"], c["lost"], c["dropped"]) == (2000, 1000, 1000, 1000)
+    assert w.summary_text().startswith(f"FAILED: {reason}; 1000 of 2000 cycles in the file, 1000 lost")
+    with pytest.raises(LogError, match=r"killed by SIGKILL; 1000 of 2000 cycles in the file \(read back\), 1000 lost"):
         w.close()
+    assert w.counts()["in_file"] == 1000
     log = read_log(path)
     assert not log.salvage.finalised and log.salvage.cycles == 1000
     assert "not finalised" in log.salvage.text

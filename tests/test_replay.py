@@ -58,12 +58,18 @@ def sim(tmp_path_factory):
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
     """A 1.5 s `run --sim --log` in a subprocess. The config is config/fivebar.yaml with
-    absolute paths, no real-time privileges asked, and the overrun streak lifted (a VM host
-    pause must not turn this test into a fault test)."""
+    absolute paths, no real-time privileges asked, and the overrun streak and the heartbeat
+    consumer times lifted (a VM host pause must not turn this test into a fault test)."""
     d = tmp_path_factory.mktemp("daemon")
     data = yaml.safe_load((CONFIG_DIR / "fivebar.yaml").read_text())
-    for key in ("robot", "controllers", "fuzzy", "drive_profile"):
+    for key in ("robot", "controllers", "fuzzy"):
         data[key] = str((CONFIG_DIR / data[key]).resolve())
+    profile_src = (CONFIG_DIR / data["drive_profile"]).resolve()   # heartbeat consumers lifted: a host
+    profile = yaml.safe_load(profile_src.read_text())               # pause is not a drive fault here
+    profile["eds"] = str(profile_src.parent / profile["eds"])
+    profile["heartbeat"].update(drive_consumer_ms=3000, master_consumer_ms=3000)
+    (d / "profile.yaml").write_text(yaml.safe_dump(profile))
+    data["drive_profile"] = str(d / "profile.yaml")
     data["loop"].update(rt_priority=None, cpus=None, lock_memory=False)
     data["safety"]["overrun_streak"] = 100_000
     config = d / "fivebar.yaml"
@@ -275,23 +281,40 @@ def test_rerun_that_does_not_reproduce_exits_1_and_names_the_cycle(daemon, tmp_p
 
 
 # ------------------------------------------------------------------ damaged and foreign input
-def test_truncated_and_corrupted_logs_report_without_traceback(sim, tmp_path):
+@pytest.mark.parametrize("size", [100, 5000])
+def test_a_log_cut_before_its_first_chunk_is_exit_2_however_short(sim, tmp_path, size):
+    """Cut inside the header (100 B) or after the header, metadata and config (5 kB), before any
+    chunk: nothing to replay either way, one line naming the file (docs/replay.md)."""
     _, path, _, _ = sim
     data = Path(path).read_bytes()
     cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:size])
+    line = one_line_error(*run_cli("replay", cut))
+    assert line.startswith(f"fivebar-rt: error: {cut}: no cycle data recoverable"), line
+
+
+def test_a_damaged_middle_chunk_is_discarded_and_rerun_stops_at_the_gap(sim, tmp_path):
+    run, _, _, _ = sim
+    small = tmp_path / "small.mcap"
+    write_log(run, ROBOT, CONTROLLERS, small, chunk_kib=64)
+    data = small.read_bytes()
+    cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
     code, out, err = run_cli("replay", cut)
-    assert "Traceback" not in out + err
-    assert code in (0, 2)
-    if code == 0:
-        assert out.splitlines()[0].startswith(f"{cut}: file not finalised")
+    assert code == 0, err
+    assert out.splitlines()[0].startswith(f"{cut}: file not finalised: recovered")
+    assert "ended: not finalised" in out
     broken = tmp_path / "broken.mcap"
     middle = len(data) // 2
     broken.write_bytes(data[:middle] + bytes(b ^ 0x5A for b in data[middle:middle + 4096]) + data[middle + 4096:])
     code, out, err = run_cli("replay", broken, "--rerun")
-    assert "Traceback" not in out + err
-    assert code in (0, 1, 2), (code, err)
-    assert out.splitlines()[0].startswith(f"{broken}:") or one_line_error(code, out, err)
+    assert code == 0, (code, err)
+    first = out.splitlines()[0]
+    assert first.startswith(f"{broken}: finalised but damaged: recovered"), first
+    recovered = int(re.search(r"recovered (\d+) cycles", first).group(1))
+    total = len(load_log([small]))
+    assert 0 < total - recovered <= 2 * 64 * 1024 // 250   # the 4 kB of damage spans at most two 64 KiB chunks
+    assert "re-run stops at the first gap" in out and "reproduced: every compared torque" in out
 
 
 def test_truncated_log_with_chunks_salvages_and_reruns_its_prefix(tmp_path):

@@ -237,3 +237,12 @@ def test_a_killed_daemon_is_shown_as_killed(tmp_path):
     first = replay.stdout.splitlines()[0]
     assert "complete:" not in first and "run cut short (producer died)" in first
     assert "ended: killed: the daemon died mid-run" in replay.stdout
+
+
+def test_on_failure_accepts_stop_or_continue_only(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "fivebar_rt.cli", "check-config",
+                           test_config(tmp_path, on_failure="ignore")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "on_failure" in lines[0] and "ignore" in lines[0], proc.stderr

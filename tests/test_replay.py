@@ -415,3 +415,34 @@ def test_load_log_errors_are_log_errors(tmp_path):
         load_log([tmp_path / "x.mcap"])
     with pytest.raises(LogError, match="directory"):
         load_log([tmp_path])
+
+
+@pytest.mark.parametrize("events, end, expected", [
+    ([("state", "stopping: duration reached", 0)], "closed", "clean stop: duration reached"),
+    ([("fault", "ESTOP: operator emergency stop (op over the socket)", 14),
+      ("state", "stopping: ESTOP: operator emergency stop (op over the socket)", 0)], "closed",
+     "fault: ESTOP: operator emergency stop (op over the socket) (exit code 14)"),
+    ([("state", "tracking circle", 0)], "producer died", "killed: the daemon died mid-run"),
+    ([("state", "tracking circle", 0)], None, "not finalised: the file was never closed"),
+])
+def test_the_summary_says_how_the_run_ended(tmp_path, events, end, expected):
+    from fivebar_rt.log import CYCLE_FIELDS, DirectLogWriter
+    from fivebar_rt.replay import run_ending
+
+    path = tmp_path / "end.mcap"
+    w = DirectLogWriter(path, {}, {}, 1000.0).start()
+    vals = [0 if kind.startswith("uint") else 0.0 for _, kind in CYCLE_FIELDS]
+    for i in range(10):
+        vals[0], vals[1] = i, i * 1e-3
+        w.write_cycle(vals)
+    for kind, text, code in events:
+        w.event(9, 9e-3, kind, text, code)
+    if end is None:          # never finalised: the chunk is flushed, the summary never written
+        w._sink._flush_chunk()
+        w._sink._file.flush()
+    else:
+        w._sink.close(end, 0)
+    log = load_log([path])
+    assert run_ending(log).startswith(expected), run_ending(log)
+    assert f"ended: {expected}" in summary_text(summarize(log))
+    assert ("complete:" in str(log.salvage)) == (end == "closed")

@@ -28,8 +28,8 @@ CDR_HEADER = b"\x00\x01\x00\x00"
 
 # (name, ros2msg primitive type, unit / meaning) -- the order IS the wire order.
 _CYCLE = (
-    ("cycle", "uint64", "cycle number, consecutive from 0 at approach/tracking start"),
-    ("t", "float64", "s since start (cycle 0)"),
+    ("cycle", "uint64", "cycle number, consecutive from 0 at the daemon's first SYNC (simulate: at t = 0)"),
+    ("t", "float64", "s from the path's start (< 0 in the approach); NaN while the drives are enabling"),
     ("th2", "float64", "rad, measured motor angle axis 2"),
     ("th5", "float64", "rad, measured motor angle axis 5"),
     ("w2", "float64", "rad/s, estimated speed axis 2"),
@@ -211,7 +211,7 @@ EVENT_SCHEMA = """\
 # fivebar_rt: state changes, faults and their reason, EMCY frames, operator commands,
 # log queue overflow. kind is one short word (see docs/log-format.md).
 uint64 cycle  # cycle number at which it happened (the current cycle)
-float64 t  # s since start
+float64 t  # s from the path's start, as in the cycle record; NaN before the approach is planned
 string kind  # state | fault | emcy | command | log_overflow | info | ...
 string text  # human-readable detail
 int64 code  # numeric detail: EMCY error code, fault code, dropped-record count; else 0

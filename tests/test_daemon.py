@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from fivebar_rt.config import CONFIG_DIR
@@ -301,11 +302,12 @@ def test_the_log_section_of_the_config_reaches_the_writer(tmp_path):
     parts = log_parts(tmp_path / "run.mcap")
     assert len(parts) == len(list(tmp_path.glob("run*.mcap")))
     logged = read_log(tmp_path / "run.mcap", all_parts=True, strict=True)
-    t = logged["t"]
-    # a new part each time a record's t is 0.5 s past its part's first (the approach has t < 0)
+    t = logged["t"][np.isfinite(logged["t"])]   # the enable cycles have no path time yet (NaN)
+    # a new part each time a record's t is 0.5 s past its part's first finite t (the approach has t < 0)
     assert len(parts) == int((t[-1] - t[0]) // 0.5) + 1 >= 5
     for part in parts[:-1]:
         span = read_log(part, strict=True)["t"]
+        span = span[np.isfinite(span)]
         assert 0.49 <= span[-1] - span[0] < 0.5
     assert logged.salvage.cycle_gaps == 0 and len(logged) == logged["cycle"][-1] + 1
     assert "/fivebar/scene" not in (tmp_path / "run.mcap").read_bytes().decode("latin-1")

@@ -57,6 +57,7 @@ _SAT2, _SAT5, _MISS2, _MISS5 = (int(f) for f in (Flag.SATURATED_2, Flag.SATURATE
 _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag.OVERRUN_SLOW_CYCLE,
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
+LOG_CHECK_S = 0.1                  # the logger's liveness is looked at this often (death noticed within 1 s)
 
 
 def _say(text: str) -> None:
@@ -116,6 +117,8 @@ class Daemon:
             max(1, min(round(0.1 * config.loop.rate_hz), int(watchdog_s / 4 * config.loop.rate_hz)))
         self.watchdog_due = 0
         self.ready_sent = False
+        self.log_check_every = max(1, round(LOG_CHECK_S * config.loop.rate_hz))   # logger alive? (non-blocking)
+        self.log_check_due = 0
         self._operator = OperatorCommands(self)  # the socket's handler, served between cycles
         if server is not None:                   # first calls allocate and import (≈ 10 ms): not in the loop
             self.stats.recent_summary(STATUS_WINDOW_CYCLES)
@@ -145,6 +148,8 @@ class Daemon:
                 if self.watchdog_every and self.cycle >= self.watchdog_due and self.stats.overrun_streak == 0:
                     notify.watchdog()                  # only from a loop whose cycles are on time
                     self.watchdog_due = self.cycle + self.watchdog_every
+                if self.log is not None and self.cycle >= self.log_check_due:
+                    self._check_log()
                 if seq.phase == Phase.NONE:
                     if self.hardware.power() == Power.ENABLED:
                         self._begin_approach()
@@ -210,7 +215,7 @@ class Daemon:
         # over a window) mean the loop cannot keep its deadline. Late wakes and host pauses are counted
         # but not faulted: the drives' heartbeat and our TPDO checks catch a loop that stalls.
         self.slow_streak = self.own_slowness.update(overrun == "slow_cycle", time.thread_time_ns() - woke_cpu_ns)
-        if self.log is not None and seq.motion_start_cycle is not None:   # one record to the logger
+        if self.log is not None:                                   # one record to the logger, from the first SYNC
             handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
             if overrun is not None:
@@ -270,6 +275,19 @@ class Daemon:
             return True
         return False
 
+    def _check_log(self) -> None:
+        """A logger that died or cannot write: a safe stop (LOG_FAILED), or with log.on_failure: continue
+        an event and tracking on; from then on each record counts as lost (and carries LOG_OVERFLOW)."""
+        self.log_check_due = self.cycle + self.log_check_every
+        problem = self.log.check()
+        if problem is None:
+            return
+        if self.config.log.on_failure == "stop":
+            self.guard.detail = problem
+            self._on_fault(Fault.LOG_FAILED)
+        else:
+            self._event("fault", f"log failed, tracking continues unlogged (log.on_failure: continue): {problem}")
+
     def _on_fault(self, fault: Fault) -> None:
         if self.fault is None:
             self.fault = fault
@@ -305,7 +323,9 @@ class Daemon:
         else:
             x = y = x_ref = y_ref = math.nan
         wake_late_us = wake_late_ns / 1e3
-        return (self.cycle - seq.motion_start_cycle, (self.cycle - seq.track_start_cycle) * self.period_s,
+        # t: s from the path's start; NaN while enabling (the approach, hence t = 0, is not planned yet)
+        t = math.nan if seq.motion_start_cycle is None else (self.cycle - seq.track_start_cycle) * self.period_s
+        return (self.cycle, t,
                 th2, th5, step.state.w2, step.state.w5, ref.th2, ref.th5, ref.w2, ref.w5, ref.a2, ref.a5,
                 x, y, x_ref, y_ref, tau2, tau5, axis2.torque_actual_nm, axis5.torque_actual_nm,
                 out.s2, out.s5, out.sdot2, out.sdot5, axis2.statusword, axis5.statusword,
@@ -320,10 +340,9 @@ class Daemon:
         if self.log is not None:
             seq = self.seq
             if seq.motion_start_cycle is None:    # before the approach is planned: no log time yet
-                self.log.event(0, math.nan, kind, text, code)
+                self.log.event(self.cycle, math.nan, kind, text, code)
             else:
-                self.log.event(self.cycle - seq.motion_start_cycle,
-                               (self.cycle - seq.track_start_cycle) * self.period_s, kind, text, code)
+                self.log.event(self.cycle, (self.cycle - seq.track_start_cycle) * self.period_s, kind, text, code)
         if kind == "state" or kind == "fault":
             notify.status(text)                # `systemctl status` shows the phase (no-op outside systemd)
         self.out(f"fivebar-rt: {text}")

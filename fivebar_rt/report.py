@@ -54,7 +54,7 @@ def status(daemon) -> dict:
         "bus_frames": hardware.traffic(),
         "fault": fault, "stop_request": d.stop_request,
         "calibration": d.calibration_note,
-        "log": None if d.log is None else {"dropped": d.log.dropped},
+        "log": None if d.log is None else d.log.counts(),   # dropped, lost, failed, ...
         "socket": None if d.server is None else {
             "path": d.server.path, "requests": d.server.requests, "errors": d.server.errors,
             "busiest_us": d.server.busiest_ns / 1e3},
@@ -84,5 +84,5 @@ def summary_text(daemon, outcome) -> str:
                  f"tracking error: RMS {rms:.4f} mm, max {d.error_max * 1e3:.4f} mm")
     lines.append(d.hardware.traffic_text())
     if d.log is not None:
-        lines.append(f"log: {d.log.dropped} records dropped")
+        lines.append(f"log: {d.log.summary_text()}")
     return "\n".join(lines)

@@ -30,7 +30,7 @@ def test_config(tmp_path, **log):
     profile_src = (CONFIG_DIR / data["drive_profile"]).resolve()
     profile = yaml.safe_load(profile_src.read_text())
     profile["eds"] = str(profile_src.parent / profile["eds"])
-    profile["heartbeat"].update(drive_consumer_ms=3000, master_consumer_ms=3000)
+    profile["heartbeat"].update(drive_consumer_ms=1000, master_consumer_ms=1000)   # the range's top (config.md)
     (tmp_path / "profile.yaml").write_text(yaml.safe_dump(profile))
     data["drive_profile"] = str(tmp_path / "profile.yaml")
     data["loop"].update(rt_priority=None, cpus=None, lock_memory=False)

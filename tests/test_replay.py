@@ -67,7 +67,7 @@ def daemon(tmp_path_factory):
     profile_src = (CONFIG_DIR / data["drive_profile"]).resolve()   # heartbeat consumers lifted: a host
     profile = yaml.safe_load(profile_src.read_text())               # pause is not a drive fault here
     profile["eds"] = str(profile_src.parent / profile["eds"])
-    profile["heartbeat"].update(drive_consumer_ms=3000, master_consumer_ms=3000)
+    profile["heartbeat"].update(drive_consumer_ms=1000, master_consumer_ms=1000)   # the range's top (config.md)
     (d / "profile.yaml").write_text(yaml.safe_dump(profile))
     data["drive_profile"] = str(d / "profile.yaml")
     data["loop"].update(rt_priority=None, cpus=None, lock_memory=False)

@@ -39,19 +39,21 @@ def cmd_simulate(args) -> int:
     from .control.build import CONTROLLER_NAMES, load_controllers
     from .model import load_robot_config
     from .replay import metrics_table, plot_run, tracking_metrics
-    from .scenario import load_scenario, scenario_names
+    from .scenario import load_scenario, scenario_names, shipped_scenarios
     from .simulate import simulate
 
     if args.list:
-        print("\n".join(scenario_names()))
+        print("\n".join(scenario_names() + shipped_scenarios()))
         return 0
     robot = load_robot_config(args.robot)
+    model = load_robot_config(args.model) if args.model else None
     controllers = load_controllers(args.controllers)
     scenario = load_scenario(args.scenario)
     names = CONTROLLER_NAMES if args.controller == "all" else (args.controller or controllers.default,)
     columns, runs = {}, {}
     for name in names:
-        run = simulate(robot, controllers, scenario, name, progress=_progress(f"{scenario.name} {name}"))
+        run = simulate(robot, controllers, scenario, name, progress=_progress(f"{scenario.name} {name}"),
+                       model_config=model)
         runs[name], columns[name] = run, tracking_metrics(run.data)
     print(f"scenario {scenario.name}: {scenario.description or scenario.path.kind}; "
           f"dt = {scenario.dt_s * 1e3:g} ms, {scenario.duration_s:g} s simulated")
@@ -61,7 +63,7 @@ def cmd_simulate(args) -> int:
         from .simulate import write_log
         for name, run in runs.items():
             target = Path(args.log) if len(runs) == 1 else Path(args.log).with_suffix(f".{name}.mcap")
-            write_log(run, robot, controllers, target)
+            write_log(run, model or robot, controllers, target, plant_robot=robot if model else None)
             print(f"log written to {target}")
     if args.plot:
         for name, run in runs.items():
@@ -81,6 +83,9 @@ def add_simulate(sub) -> None:
     p.add_argument("--log", metavar="MCAP", help="log every cycle to this MCAP file")
     p.add_argument("--robot", default=str(CONFIG_DIR / "robot.yaml"), help="robot YAML")
     p.add_argument("--controllers", default=str(CONFIG_DIR / "controllers.yaml"), help="controllers YAML")
+    p.add_argument("--model", metavar="ROBOT.yaml",
+                   help="the robot the controllers' model is, e.g. `identify --out`'s, with its friction "
+                        "(default: --robot, the plant's nominal robot)")
     p.set_defaults(func=cmd_simulate)
 
 
@@ -98,6 +103,10 @@ def cmd_replay(args) -> int:
     log = load_log(args.files, fields=None if args.csv else SUMMARY_FIELDS)
     if reading is not None:
         reading(1.0)
+    if args.closed_loop:
+        return _replay_closed_loop(args, log, sets, names)
+    if args.model or args.plant:
+        raise UserError("--model and --plant go with --closed-loop")
     config = run_config(log) if (args.rerun or names or sets) else None
     if sets and not names:
         names = [config.controller]         # --set alone: the logged controller with other gains
@@ -176,7 +185,82 @@ def add_replay(sub) -> None:
     p.add_argument("--plot", metavar="PNG", help="the paper-style figure of the tracking phase")
     p.add_argument("--csv", metavar="CSV", help="every cycle field, header row, one row per cycle")
     p.add_argument("--events", type=int, default=20, metavar="N", help="events listed in the summary (default 20)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="simulate each --controller (default: the logged one) on the plant identified from this log "
+                        "(or --plant), from its initial state on its own reference; predicted beside logged tracking")
+    p.add_argument("--model", metavar="ROBOT.yaml", help="--closed-loop: the controllers' model (default: the logged robot)")
+    p.add_argument("--plant", metavar="ROBOT.yaml",
+                   help="--closed-loop: the plant (default: `identify` of this log)")
     p.set_defaults(func=cmd_replay)
+
+
+def _replay_closed_loop(args, log, sets, names) -> int:
+    """`replay --closed-loop`: predicted tracking of each controller beside the logged one."""
+    from .control.build import with_overrides
+    from .identify import identify_logs, report_text
+    from .model import load_robot_config
+    from .replay import closed_loop, logged_closed_loop_metrics, metrics_table, run_config
+
+    config = run_config(log)
+    names = names or [config.controller]
+    for target, key, _ in sets:
+        if target is not None and target not in names:
+            raise UserError(f"--set {target}.{key}: {target} is not a closed-loop controller here "
+                            f"(controllers: {', '.join(names)})")
+    plans = []
+    for name in names:
+        overrides = {key: value for target, key, value in sets if target in (None, name)}
+        with_overrides(config.controllers, name, overrides)    # an unknown key or bad value: exit 2 now
+        plans.append((name, overrides))
+    model = load_robot_config(args.model) if args.model else None
+    if args.plant:
+        plant = load_robot_config(args.plant)
+        print(f"plant: {args.plant}")
+    else:
+        result, plant = identify_logs([args.files[0]], prior=config.robot_config)
+        print("plant: identified from the log")
+        print(report_text(result, plant))
+    columns = {"logged": logged_closed_loop_metrics(log)}
+    for name, overrides in plans:
+        label = name + "".join(f" {k}={v}" for k, v in overrides.items())
+        r = closed_loop(log, config, plant, name, overrides, model, progress=_progress(f"closed loop {label}"))
+        columns[f"{label} (sim)"] = r.metrics
+        for note in r.notes:
+            print(f"  note: {note}")
+    print("closed-loop what-if: each controller simulated on the plant from the log's first state, on its "
+          "reference (tracking phase, converged window = its second half):")
+    print(metrics_table(columns))
+    return 0
+
+
+# --- identify ------------------------------------------------------------------------------
+def cmd_identify(args) -> int:
+    """Exit 0; 2 for bad input, including a log that does not excite the robot enough."""
+    from .identify import identify_logs, report_text, write_robot_yaml
+    from .model import load_robot_config
+
+    prior = load_robot_config(args.robot) if args.robot else None
+    baseline = load_robot_config(args.baseline) if args.baseline else None
+    result, config = identify_logs(args.files, prior=prior, baseline=baseline)   # IdentificationError: a LogError
+    print(report_text(result, config, baseline))
+    if args.out:
+        write_robot_yaml(config, args.out, result, args.files)
+        print(f"robot written to {args.out} (use it as --robot/--model, or as the daemon config's robot:)")
+    return 0
+
+
+def add_identify(sub) -> None:
+    p = sub.add_parser("identify", help="least-squares identification of the dynamics and friction from logged runs",
+                       description="Base parameters of the linkage, viscous and Coulomb friction per motor (and with "
+                                   "--baseline the tool payload) from logged motion; record it with "
+                                   "`run --scenario excite`. See docs/identification.md.")
+    p.add_argument("files", nargs="+", metavar="LOG.mcap", help="logged runs of the same robot (each file one run)")
+    p.add_argument("--out", metavar="FILE.yaml", help="write the identified robot here (robot, motors, friction)")
+    p.add_argument("--baseline", metavar="ROBOT.yaml",
+                   help="the robot identified without its tool: the payload is what the mass at P gained since")
+    p.add_argument("--robot", metavar="ROBOT.yaml",
+                   help="geometry, motors and the unidentifiable split (default: the robot the log's config names)")
+    p.set_defaults(func=cmd_identify)
 
 
 # --- check-config --------------------------------------------------------------------------
@@ -478,7 +562,8 @@ def add_bus_budget(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="fivebar-rt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay):
+    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay,
+                add_identify):
         add(sub)
     return parser
 

@@ -493,7 +493,7 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     if n < n_all:
         notes.append(f"re-run stops at the first gap in cycle (after cycle {cycle[n - 1]}): "
                      f"{n_all - n} later cycles not re-run")
-    robot = FiveBar(config.robot_config.robot)
+    robot = FiveBar.from_config(config.robot_config)   # with the model's friction, as the logged controller had it
     motors, period = config.robot_config.motors, config.period_s
     if name == "fsmc" and config.fuzzy is not None:   # the logged sets and rules, not this checkout's file
         from .control.smc import FuzzySlidingMode
@@ -655,3 +655,132 @@ def write_csv(log: Log, path, progress: Callable[[float], None] | None = None, b
             if progress is not None:
                 progress(min(1.0, (start + block) / n))
     return n
+
+
+# ================================================================== closed-loop what-if
+@dataclass
+class ClosedLoopResult:
+    """One controller simulated on a plant from the log's initial state, on the log's reference."""
+    label: str
+    controller: str
+    data: dict            # the columns `tracking_metrics` reads, every cycle of the simulated run
+    metrics: TrackingMetrics
+    wall_s: float
+    notes: list[str] = field(default_factory=list)
+
+
+def closed_loop_plant(plant_config, period_s: float, th2: float, th5: float, w2: float, w5: float):
+    """A `Plant` that is the robot of `plant_config` (a RobotConfig: identified or given) with its
+    friction. The plant models one friction for both motors: the mean of the two axes."""
+    from .model import FiveBar
+    from .sim.plant import Plant, PlantConfig
+    f = plant_config.friction
+    sim = PlantConfig(viscous_nms=0.5 * sum(f.viscous_nms), coulomb_nm=0.5 * sum(f.coulomb_nm),
+                      coulomb_smoothing_radps=f.coulomb_smoothing_radps)
+    motors = plant_config.motors
+    plant = Plant(FiveBar(plant_config.robot), sim, period_s, motors.peak_torque_nm, motors.encoder_counts_per_rev,
+                  th2, th5, w2, w5)
+    notes = []
+    for name in ("viscous_nms", "coulomb_nm"):
+        a, b = getattr(f, name)
+        if abs(a - b) > 0.1 * max(abs(a), abs(b), 1e-12):
+            notes.append(f"the plant's {name} differs by axis ({a:.4g}, {b:.4g}); simulated with their mean")
+    return plant, notes
+
+
+def _initial_speeds(log: Log, period: float) -> tuple[float, float]:
+    """Motor speeds at cycle 0 from the first logged angles (a quadratic over 20 ms)."""
+    n = min(len(log), max(3, int(round(0.02 / period))))
+    t = np.arange(n) * period
+    return tuple(float(np.polyfit(t, np.asarray(log[f][:n], dtype=float), 2)[1]) for f in ("th2", "th5"))
+
+
+def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | None = None,
+                overrides: dict | None = None, model_config=None,
+                progress: Callable[[float], None] | None = None) -> ClosedLoopResult:
+    """`controller` (default: the logged one, with gain `overrides`) simulated in closed loop on
+    `plant_config` (a RobotConfig with friction: e.g. `identify` of this log), from the log's first
+    angles, on the log's own reference: a simulate log's path from t = 0, a daemon log's approach
+    from its first cycle then its path. The controller's model is `model_config` (default: the
+    logged robot). Timing as the daemon: the torque of cycle k acts during cycle k+1."""
+    from .control.build import build_controller, with_overrides
+    from .cycle import ControlStep
+    from .loop import approach_path
+    from .model import FiveBar, KinematicsError
+    from .trajectory import JointTrajectory, Path as TaskPath, joint_trajectory, point_to_point
+
+    name = controller or config.controller
+    overrides = dict(overrides or {})
+    controllers = with_overrides(config.controllers, name, overrides) if overrides else config.controllers
+    label = name + "".join(f" {k}={v}" for k, v in overrides.items())
+    n = len(log)
+    if n < 2:
+        raise LogError(f"{log.paths[0]}: fewer than 2 cycles: nothing to simulate")
+    period = config.period_s
+    model = FiveBar.from_config(model_config if model_config is not None else config.robot_config)
+    motors = config.robot_config.motors
+    if name == "fsmc" and config.fuzzy is not None:
+        from .control.smc import FuzzySlidingMode
+        law = FuzzySlidingMode(model, controllers.fsmc, period, fuzzy=config.fuzzy)
+    else:
+        law = build_controller(name, model, controllers, period)
+    path = TaskPath(config.path_config)
+    track = joint_trajectory(model, path, period)
+    step = ControlStep(model, law, track, period, controllers.estimator.velocity_bandwidth_hz, motors.torque_limit_nm)
+    th2_0, th5_0 = float(log["th2"][0]), float(log["th5"][0])
+    w2_0, w5_0 = _initial_speeds(log, period)
+    plant, notes = closed_loop_plant(plant_config, period, th2_0, th5_0, w2_0, w5_0)
+    phase = phase_of(log["flags"]).astype(np.int64)
+    moving = (phase == int(Phase.APPROACH)) | (phase == int(Phase.TRACK))
+    cycles = int(np.flatnonzero(moving)[-1]) + 1 if np.any(moving) else n
+    switch = 0
+    if config.kind == "daemon":
+        logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
+        if all(map(math.isfinite, logged_start)):
+            approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
+        else:
+            approach = approach_path(model, path, SimpleNamespace(trajectory=SimpleNamespace(
+                approach_speed_mps=config.approach_speed_mps)), th2_0, th5_0)
+        switch = math.ceil(approach.duration_s / period)
+        step.reset(JointTrajectory(model, approach))
+    rows = []
+    th2, th5 = plant.encoder_angles()
+    applied2 = applied5 = 0.0
+    compute, advance, state, ref = step.compute, plant.step_and_read, step.state, step.ref
+    started = time.perf_counter()
+    k = 0
+    report_every = max(1, cycles // 100)
+    try:
+        for k in range(cycles):
+            if k == switch and switch:
+                step.trajectory = track
+            t = (k - switch) * period
+            out = compute(t if k >= switch else k * period, th2, th5)
+            rows.append((k * period, step.x, step.y, ref.x, ref.y, out.tau2, out.tau5, step.saturated,
+                         float(k >= switch)))
+            th2, th5 = advance(applied2, applied5)
+            applied2, applied5 = out.tau2, out.tau5
+            if progress is not None and k % report_every == 0:
+                progress(k / cycles)
+    except KinematicsError as exc:
+        raise LogError(f"{log.paths[0]}: the closed-loop {label} left the workspace at cycle {k}: {exc}") from None
+    wall = time.perf_counter() - started
+    if progress is not None:
+        progress(1.0)
+    cols = np.array(rows, dtype=float).T
+    data = dict(zip(("t", "x", "y", "x_ref", "y_ref", "tau2", "tau5", "saturated", "tracking"), cols))
+    data["saturated"] = data["saturated"].astype(np.int64)
+    return ClosedLoopResult(label, name, data, _closed_loop_metrics(data, data["tracking"] > 0), wall, notes)
+
+
+def _closed_loop_metrics(data, tracking) -> TrackingMetrics:
+    """`tracking_metrics` over the tracking cycles (converged window: their second half)."""
+    return tracking_metrics({k: np.asarray(v)[tracking] for k, v in data.items()})
+
+
+def logged_closed_loop_metrics(log: Log) -> TrackingMetrics:
+    """The logged run's metrics on the same window a closed-loop what-if reports (tracking, second half)."""
+    mask = tracking_mask(log)
+    if not np.any(mask):
+        raise LogError(f"{log.paths[0]}: no tracking phase to compare a closed-loop what-if with")
+    return tracking_metrics(tracking_data(log, _selector(mask)))

@@ -1,7 +1,8 @@
 """Scenarios: a path, a start condition, a control period, a plant.
 
 Named scenarios compose from config/scenarios/paper.yaml:
-fig{4,5,6}-{circle,line,lemniscate}[-2x][-dt2|-dt5][-mismatch][-payload].
+fig{4,5,6}-{circle,line,lemniscate}[-2x][-dt2|-dt5][-mismatch][-payload]; the other files
+of config/scenarios/ are scenarios by their own name (`excite`, for identification).
 A scenario can also be a YAML file holding one `ScenarioConfig` mapping.
 """
 from __future__ import annotations
@@ -112,10 +113,18 @@ def named_scenario(name: str, path=PAPER_FILE) -> ScenarioConfig:
     )
 
 
+def shipped_scenarios() -> list[str]:
+    """Scenarios shipped as their own file in config/scenarios/ (`excite`), besides paper.yaml's matrix."""
+    return sorted(p.stem for p in PAPER_FILE.parent.glob("*.yaml") if p != PAPER_FILE)
+
+
 def load_scenario(name_or_file: str) -> ScenarioConfig:
     """A named scenario, or a YAML file (anything ending in .yaml/.yml or containing a '/')."""
     if name_or_file.endswith((".yaml", ".yml")) or "/" in name_or_file:
         return from_mapping(ScenarioConfig, load_yaml(name_or_file), name_or_file)
+    if name_or_file in shipped_scenarios():
+        path = PAPER_FILE.parent / f"{name_or_file}.yaml"
+        return from_mapping(ScenarioConfig, load_yaml(path), path)
     return named_scenario(name_or_file)
 
 

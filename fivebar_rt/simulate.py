@@ -54,19 +54,23 @@ def start_state(robot: FiveBar, scenario: ScenarioConfig, trajectory: JointTraje
 
 
 def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario: ScenarioConfig,
-             controller_name: str, progress=None, on_cycle=None, compiled: bool | None = None) -> SimulationRun:
+             controller_name: str, progress=None, on_cycle=None, compiled: bool | None = None,
+             model_config: RobotConfig | None = None) -> SimulationRun:
     """Run one scenario; `progress(fraction)` is called now and then, `on_cycle(k, step)` every cycle.
 
-    `compiled`: the plant's integrator in numba (`Plant`'s default: when installed) or pure Python."""
+    `compiled`: the plant's integrator in numba (`Plant`'s default: when installed) or pure Python.
+    `model_config`: the robot the controllers' model is (`simulate --model`, e.g. an identified one,
+    with its friction); None = the plant's nominal robot `robot_config`, as before."""
     robot = FiveBar(robot_config.robot)
+    model = FiveBar.from_config(model_config if model_config is not None else robot_config)
     motors, dt = robot_config.motors, scenario.dt_s
     path = Path(scenario.path)
     check_workspace(robot, path, scenario.singularity_margin, scenario.duration_s)
     trajectory = joint_trajectory(robot, path, dt)
     plant = Plant(robot, scenario.plant, dt, motors.peak_torque_nm, motors.encoder_counts_per_rev,
                   *start_state(robot, scenario, trajectory), compiled=compiled)
-    controller = build_controller(controller_name, robot, controllers, dt)
-    step = ControlStep(robot, controller, trajectory, dt, controllers.estimator.velocity_bandwidth_hz,
+    controller = build_controller(controller_name, model, controllers, dt)
+    step = ControlStep(model, controller, joint_trajectory(model, path, dt), dt, controllers.estimator.velocity_bandwidth_hz,
                        motors.torque_limit_nm)
 
     cycles = int(round(scenario.duration_s / dt)) + 1
@@ -103,17 +107,23 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     return SimulationRun(scenario, controller_name, data, wall)
 
 
-def log_config(run: SimulationRun, robot_config: RobotConfig, controllers: ControllersConfig) -> dict:
-    """The resolved configuration a simulate log attaches (`replay --rerun` rebuilds the run from it)."""
+def log_config(run: SimulationRun, robot_config: RobotConfig, controllers: ControllersConfig,
+               plant_robot: RobotConfig | None = None) -> dict:
+    """The resolved configuration a simulate log attaches (`replay --rerun` rebuilds the run from it).
+    `robot` is the controllers' model; `plant_robot`, when the plant's nominal robot differs from it
+    (`simulate --model`), that one (the scenario's plant section scales it)."""
     from .config import load_yaml
     from .control.fuzzy import PAPER_CONFIG
     # `fuzzy`: the sets and rules FSMC was built from (build_controller reads config/fuzzy.yaml)
-    return {"kind": "simulate", "controller": run.controller, "robot": robot_config,
-            "controllers": controllers, "scenario": run.scenario, "fuzzy": load_yaml(PAPER_CONFIG)}
+    config = {"kind": "simulate", "controller": run.controller, "robot": robot_config,
+              "controllers": controllers, "scenario": run.scenario, "fuzzy": load_yaml(PAPER_CONFIG)}
+    if plant_robot is not None:
+        config["plant_robot"] = plant_robot
+    return config
 
 
 def write_log(run: SimulationRun, robot_config: RobotConfig, controllers: ControllersConfig, path, *,
-              overwrite: bool = False, **writer_options) -> list:
+              overwrite: bool = False, plant_robot: RobotConfig | None = None, **writer_options) -> list:
     """Write the run's cycles to MCAP in the daemon's record layout (`fivebar_rt.log`), synchronously.
 
     Every cycle is phase TRACK, `cycle` = k, `t` from the run. What the simulator has no
@@ -144,7 +154,7 @@ def write_log(run: SimulationRun, robot_config: RobotConfig, controllers: Contro
                 "controller": run.controller, "scenario": run.scenario.name, "source": "fivebar-rt simulate"}
     robot = FiveBar(robot_config.robot)
     writer_options.setdefault("linkage", (robot.geometry, robot.assembly))   # /fivebar/scene, as the daemon's
-    writer = DirectLogWriter(path, log_config(run, robot_config, controllers), metadata, 1.0 / dt,
+    writer = DirectLogWriter(path, log_config(run, robot_config, controllers, plant_robot), metadata, 1.0 / dt,
                              overwrite=overwrite, **writer_options)
     with writer:
         writer.event(0, 0.0, "info", f"simulated: scenario {run.scenario.name}, controller {run.controller}, "

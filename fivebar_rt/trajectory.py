@@ -19,7 +19,7 @@ from .control.base import JointReference
 from .model import FiveBar, KinematicsError
 from .model import kinematics
 
-PathKind = Literal["circle", "line", "lemniscate", "point-to-point"]
+PathKind = Literal["circle", "line", "lemniscate", "point-to-point", "excite"]
 
 
 class TrajectoryError(ValueError):
@@ -39,6 +39,20 @@ class PathConfig:
     period_s: float = checked(2.0, positive, "a positive period (s)")    # one lap / one back-and-forth at speed 1
     speed: float = checked(1.0, positive, "a positive speed factor")     # multiplies the path rate
     ramp_s: float = checked(0.0, non_negative, "a ramp time ≥ 0 (s)")    # speed ramps from rest over this time
+    # excite: a band-limited Fourier series in joint space, harmonic k of the path rate per row
+    # entry (docs/identification.md); the task path is its forward kinematics on `geometry_m`
+    joint_center_deg: tuple[float, float] = (100.0, 80.0)
+    joint_sin_deg: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+    joint_cos_deg: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+    geometry_m: tuple[float, float, float, float, float] = (0.310, 0.250, 0.250, 0.250, 0.250)
+
+    def __post_init__(self):
+        if self.kind == "excite":
+            if len(self.joint_sin_deg[0]) != len(self.joint_sin_deg[1]) or \
+                    len(self.joint_cos_deg[0]) != len(self.joint_cos_deg[1]):
+                raise ValueError("joint_sin_deg and joint_cos_deg need as many harmonics for each motor")
+            if not (any(self.joint_sin_deg[0] + self.joint_sin_deg[1] + self.joint_cos_deg[0] + self.joint_cos_deg[1])):
+                raise ValueError("an excite path needs joint_sin_deg or joint_cos_deg amplitudes")
 
 
 class Path:
@@ -52,7 +66,15 @@ class Path:
             "line": self._line,
             "lemniscate": self._lemniscate,
             "point-to-point": self._min_jerk,
+            "excite": self._excite,
         }[config.kind]
+        if config.kind == "excite":
+            self._geometry = kinematics.Geometry(*config.geometry_m)
+            rad = math.radians
+            n = max(len(config.joint_sin_deg[0]), len(config.joint_cos_deg[0]))
+            rows = [tuple(r) + (0.0,) * (n - len(r)) for r in (*config.joint_sin_deg, *config.joint_cos_deg)]
+            self._harmonics = [(k + 1, rad(a2), rad(a5), rad(b2), rad(b5))
+                               for k, (a2, a5, b2, b5) in enumerate(zip(*rows))]
 
     @property
     def duration_s(self) -> float | None:
@@ -102,6 +124,26 @@ class Path:
         s, co, s2, c2 = math.sin(phi), math.cos(phi), math.sin(2 * phi), math.cos(2 * phi)
         return (c.center_m[0] + a * s, c.center_m[1] + b * s2,
                 a * co, 2 * b * c2, -a * s, -4 * b * s2)
+
+    def _excite(self, phi):
+        # q(φ) = c + Σₖ aₖ·sin(kφ) + bₖ·cos(kφ) per motor, then P = FK(q) with ṗ = J·q', p̈ = J·q'' + J̇q'
+        c = self.config
+        q2, q5 = math.radians(c.joint_center_deg[0]), math.radians(c.joint_center_deg[1])
+        d2 = d5 = dd2 = dd5 = 0.0
+        for k, a2, a5, b2, b5 in self._harmonics:
+            s, co = math.sin(k * phi), math.cos(k * phi)
+            q2 += a2 * s + b2 * co
+            q5 += a5 * s + b5 * co
+            d2 += k * (a2 * co - b2 * s)
+            d5 += k * (a5 * co - b5 * s)
+            dd2 -= k * k * (a2 * s + b2 * co)
+            dd5 -= k * k * (a5 * s + b5 * co)
+        g = self._geometry
+        ls = kinematics.link_state(g, q2, q5, 1)
+        (j11, j12), (j21, j22) = kinematics.jacobian(g, ls)
+        cx, cy = kinematics.task_convective(g, ls, d2, d5)
+        return (ls.px, ls.py, j11 * d2 + j12 * d5, j21 * d2 + j22 * d5,
+                j11 * dd2 + j12 * dd5 + cx, j21 * dd2 + j22 * dd5 + cy)
 
     def _min_jerk(self, t):
         c = self.config

@@ -1,10 +1,13 @@
 """Computed torque (paper eq. 3–4, with H⁻¹ and ė where the paper prints a transpose and θ̇).
 
-T = H⁻¹(n − F) with n = q̈_d − 2λė − λ²e, which is M·n + h in the model's terms.
+T = H⁻¹(n − F) with n = q̈_d − 2λė − λ²e, which is M·n + h in the model's terms; plus the
+model's motor friction v·w + c·tanh(w/ε) at the estimated speed when it has one (identified
+robots, docs/identification.md; none = the paper's law exactly).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import tanh
 
 from ..config import positive, required
 from ..model import FiveBar
@@ -24,6 +27,7 @@ class ComputedTorque:
         lam = gains.lambda_per_s
         self.kd, self.kp = 2.0 * lam, lam * lam      # critically damped error dynamics
         self.mass_and_bias = robot.mass_and_bias_at
+        self.friction = robot.friction
 
     def reset(self) -> None:
         pass
@@ -37,6 +41,12 @@ class ComputedTorque:
         n2 = ref.a2 - kd * (w2 - ref.w2) - kp * (state.th2 - ref.th2)
         n5 = ref.a5 - kd * (w5 - ref.w5) - kp * (state.th5 - ref.th5)
         m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
-        out.tau2 = out.tau_hat2 = m11 * n2 + m12 * n5 + h2
-        out.tau5 = out.tau_hat5 = m12 * n2 + m22 * n5 + h5
+        t2, t5 = m11 * n2 + m12 * n5 + h2, m12 * n2 + m22 * n5 + h5
+        f = self.friction
+        if f is not None:
+            (v2, v5), (c2, c5), eps = f.viscous_nms, f.coulomb_nm, f.coulomb_smoothing_radps
+            t2 += v2 * w2 + c2 * tanh(w2 / eps)
+            t5 += v5 * w5 + c5 * tanh(w5 / eps)
+        out.tau2 = out.tau_hat2 = t2
+        out.tau5 = out.tau_hat5 = t5
         return out

@@ -59,6 +59,7 @@ class _SlidingBase:
     def __init__(self, robot: FiveBar, gains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
         self.mass_and_bias = robot.mass_and_bias_at
+        self.friction = robot.friction   # the model's identified motor friction, fed forward in T̂ (None: none)
         self.lam, self.speed = gains.lambda_per_s, gains.approach_speed_radps
         # Discrete first-order low-passes with the configured cut-offs.
         self.sdot_alpha = 1.0 - math.exp(-2.0 * math.pi * gains.sdot_filter_hz * dt)
@@ -145,6 +146,11 @@ class _SlidingBase:
                     c2, c5 = c2 if c2 > 0.0 else 0.0, c5 if c5 > 0.0 else 0.0
                     self.coulomb2, self.coulomb5 = c2, c5
                 p2, p5 = p2 + c2 * r2, p5 + c5 * r5
+        f = self.friction
+        if f is not None:
+            (fv2, fv5), (fc2, fc5), eps = f.viscous_nms, f.coulomb_nm, f.coulomb_smoothing_radps
+            p2 += fv2 * w2 + fc2 * tanh(w2 / eps)
+            p5 += fv5 * w5 + fc5 * tanh(w5 / eps)
         if self.dob_alpha:
             if self.prev_w2 is not None:
                 # What neither the model nor the estimates explain.

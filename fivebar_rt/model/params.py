@@ -92,16 +92,35 @@ class MotorParams:
 
 
 @dataclass(frozen=True, kw_only=True)
+class MotorFriction:
+    """Friction at the motors (axis 2, axis 5): v·w + c·tanh(w/ε), as `fivebar-rt identify` writes it.
+    All zero (the default) = no friction in the model: the control laws are then exactly the paper's."""
+    viscous_nms: tuple[float, float] = (0.0, 0.0)
+    coulomb_nm: tuple[float, float] = (0.0, 0.0)
+    coulomb_smoothing_radps: float = checked(0.01, positive, "a positive speed (rad/s) over which friction changes sign")
+
+    def __post_init__(self):
+        for name in ("viscous_nms", "coulomb_nm"):
+            if min(getattr(self, name)) < 0.0:
+                raise ValueError(f"friction.{name} must be ≥ 0 on both axes, got {list(getattr(self, name))}")
+
+    @property
+    def active(self) -> bool:
+        return any(self.viscous_nms) or any(self.coulomb_nm)
+
+
+@dataclass(frozen=True, kw_only=True)
 class RobotConfig:
     robot: RobotParams
     motors: MotorParams
+    friction: MotorFriction = MotorFriction()   # optional section; identified robots have one
 
 
 def load_robot_config(path: str | Path) -> RobotConfig:
     return from_mapping(RobotConfig, load_yaml(path), path)
 
 
-__all__ = ["TABLE1", "RobotParams", "MotorParams", "RobotConfig", "load_robot_config", "ConfigError",
+__all__ = ["TABLE1", "RobotParams", "MotorParams", "MotorFriction", "RobotConfig", "load_robot_config", "ConfigError",
            "WORKING_MODE_SIDES"]
 
 

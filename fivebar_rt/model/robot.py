@@ -17,8 +17,10 @@ _ASSEMBLY_SIGN = {"left": 1, "right": -1}
 
 
 class FiveBar:
-    def __init__(self, params: RobotParams):
+    def __init__(self, params: RobotParams, friction=None):
         self.params = params
+        # MotorFriction the control laws feed forward; None = none (their paper forms exactly)
+        self.friction = friction if friction is not None and friction.active else None
         p = params
         self.geometry = kinematics.Geometry(p.l1_m, p.l2_m, p.l3_m, p.l4_m, p.l5_m)
         self.inertia = dynamics.lumped(p)
@@ -34,11 +36,16 @@ class FiveBar:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "FiveBar":
-        return cls(load_robot_config(path).robot)
+        return cls.from_config(load_robot_config(path))
+
+    @classmethod
+    def from_config(cls, config) -> "FiveBar":
+        """The robot of a `RobotConfig`, with its motor friction."""
+        return cls(config.robot, config.friction)
 
     def replaced(self, **changes) -> "FiveBar":
         """The same robot with some parameters changed (e.g. a perturbed plant)."""
-        return FiveBar(dataclasses.replace(self.params, **changes))
+        return FiveBar(dataclasses.replace(self.params, **changes), self.friction)
 
     # --- kinematics -----------------------------------------------------------
     def forward_kinematics(self, th2, th5, assembly=None):

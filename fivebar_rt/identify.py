@@ -23,13 +23,13 @@ from .model import FiveBar, MotorFriction, RobotConfig
 from .model import regressor as reg
 
 FRICTION_NAMES = ("viscous2_nms", "viscous5_nms", "coulomb2_nm", "coulomb5_nm")
-FILTER_WINDOW_S = 0.051      # Savitzky–Golay window: ±25 ms (its -3 dB point is ≈ 16 Hz at order 4)
+FILTER_WINDOW_S = 0.101      # Savitzky–Golay window for angles and speeds: ±50 ms (order 4)
 FILTER_ORDER = 4
-MIN_SPEED_RADPS = 0.2        # rows with a slower motor are dropped: Coulomb friction flips there and
-                             # the filter smears the flip over its window
+MIN_SPEED_RADPS = 0.05       # windows with a slower motor are dropped: friction is ill-defined there
+ROW_WINDOW_S = 0.05          # each regression row integrates the dynamics over this long
 HOLDOUT = 0.2                # the last fifth of each log is the cross-validation part
 COND_LIMIT = 200.0           # refuse above this (column-scaled regressor); excite: docs/identification.md
-MIN_ROWS = 2000
+MIN_ROWS = 200                # windows
 
 
 class IdentificationError(LogError):
@@ -38,20 +38,15 @@ class IdentificationError(LogError):
 
 @dataclass
 class Samples:
-    """One log's motion as the regression reads it: angles, filtered rates, the torque that acted."""
+    """One log's motion as the regression reads it: per contiguous run of moving cycles, the
+    filtered angles and speeds at each sample and the torque that acted over each period."""
     source: str
-    th2: np.ndarray
-    th5: np.ndarray
-    w2: np.ndarray
-    w5: np.ndarray
-    a2: np.ndarray
-    a5: np.ndarray
-    tau2: np.ndarray
-    tau5: np.ndarray
+    dt: float
+    runs: list = field(default_factory=list)    # dicts: th2, th5, w2, w5 (n), u2, u5 (n − 1)
     torque_source: str = "commanded"
 
     def __len__(self) -> int:
-        return len(self.th2)
+        return sum(len(r["th2"]) for r in self.runs)
 
 
 def _savgol():
@@ -65,11 +60,10 @@ def _savgol():
 def samples_from_log(log: Log, window_s: float = FILTER_WINDOW_S) -> Samples:
     """The moving cycles of `log` (approach and tracking, no fault) as regression samples.
 
-    Velocities and accelerations: Savitzky–Golay derivatives (zero phase) of the logged angles.
-    Torque: the one logged at cycle k acts from k+1 to k+2 (one period of transport delay);
-    at sample k the torque is the mean of the two periods either side, filtered like the angles
-    so both sides of τ = Y·β see the same smoothing. Where the drives report their torque
-    (tau*_actual: the torque of the period that ended at that sample) it is used instead.
+    Angles and speeds: Savitzky–Golay smoothing and derivative (zero phase) of the logged angles.
+    Torque: the one logged at cycle k acts from k+1 to k+2 (one period of transport delay); where
+    the drives report theirs (tau*_actual: the torque of the period that ended at that sample) that
+    is used instead. No accelerations: `fit` uses the integrated form of the dynamics.
     """
     savgol = _savgol()
     name = str(log.paths[0]) if log.paths else "log"
@@ -85,44 +79,35 @@ def samples_from_log(log: Log, window_s: float = FILTER_WINDOW_S) -> Samples:
     moving = ((phase == int(Phase.APPROACH)) | (phase == int(Phase.TRACK))) & ((flags & int(Flag.FAULT)) == 0)
     cycle = np.asarray(log["cycle"]).astype(np.int64)
     window = max(FILTER_ORDER + 3, int(round(window_s / dt)) | 1)
+    half = window // 2
     # contiguous runs of moving cycles with consecutive cycle numbers
     breaks = np.flatnonzero(~moving[1:] | ~moving[:-1] | (np.diff(cycle) != 1)) + 1
     parts = [s for s in np.split(np.arange(len(cycle)), breaks) if len(s) and moving[s[0]]]
     actual = all(f in log.fields for f in ("tau2_actual", "tau5_actual"))
-    out = {k: [] for k in ("th2", "th5", "w2", "w5", "a2", "a5", "tau2", "tau5")}
-    used_actual = False
+    result = Samples(name, dt)
     for idx in parts:
-        if len(idx) < window + 4:
+        if len(idx) < 2 * window + 4:
             continue
-        th = [np.asarray(log[f], dtype=float)[idx] for f in ("th2", "th5")]
-        # u[k]: torque acting over [t_k, t_k+1]
-        u = []
+        run = {}
         for axis in ("2", "5"):
+            q = np.asarray(log["th" + axis], dtype=float)[idx]
             commanded = np.asarray(log["tau" + axis], dtype=float)[idx]
-            period = np.concatenate([[np.nan], commanded[:-1]])
+            u = commanded[:-2]            # u[j] acts over [t_(j+1), t_(j+2)]
             if actual:
                 reported = np.asarray(log[f"tau{axis}_actual"], dtype=float)[idx]
-                shifted = np.concatenate([reported[1:], [np.nan]])
-                if np.isfinite(shifted[:-1]).all() and np.any(shifted[:-1] != 0.0):
-                    period, used_actual = shifted, True
-            u.append(period)
-        for axis, q, uk in zip(("2", "5"), th, u):
-            at_sample = 0.5 * (uk + np.concatenate([[np.nan], uk[:-1]]))   # mean of the periods around t_k
-            keep = slice(2, len(q) - 1)    # samples with both neighbouring torques known
-            q_, tau_ = q[keep], at_sample[keep]
-            out["th" + axis].append(savgol(q_, window, FILTER_ORDER))
-            out["w" + axis].append(savgol(q_, window, FILTER_ORDER, deriv=1, delta=dt))
-            out["a" + axis].append(savgol(q_, window, FILTER_ORDER, deriv=2, delta=dt))
-            out["tau" + axis].append(savgol(tau_, window, FILTER_ORDER))
-        # the filter's ends are polynomial extrapolations: drop half a window at each end
-        half = window // 2
-        for k in out:
-            out[k][-1] = out[k][-1][half:-half]
-    if not out["th2"]:
-        raise IdentificationError(f"{name}: no stretch of moving cycles longer than the {window}-sample filter "
+                if np.isfinite(reported[2:]).all() and np.any(reported[2:] != 0.0):
+                    u, result.torque_source = reported[2:], "drive-reported"
+            # samples 1 .. n-2 have the torque of the period after them known; the filter's ends
+            # (where it extrapolates) are dropped
+            th, w = savgol(q, window, FILTER_ORDER), savgol(q, window, FILTER_ORDER, deriv=1, delta=dt)
+            keep = slice(1 + half, len(q) - 1 - half)
+            run["th" + axis], run["w" + axis] = th[keep], w[keep]
+            run["u" + axis] = u[half:len(q) - 2 - half]
+        result.runs.append(run)
+    if not result.runs:
+        raise IdentificationError(f"{name}: no stretch of moving cycles longer than twice the {window}-sample filter "
                                   "window: nothing to identify (record a run with `--scenario excite`)")
-    arrays = {k: np.concatenate(v) for k, v in out.items()}
-    return Samples(name, torque_source="drive-reported" if used_actual else "commanded", **arrays)
+    return result
 
 
 @dataclass
@@ -157,16 +142,45 @@ class Identification:
                              coulomb_smoothing_radps=self.smoothing_radps)
 
 
-def design_matrix(robot: FiveBar, s: Samples, smoothing_radps: float):
-    """(A, b, keep): the stacked rows (motor 2 then motor 5 of each kept sample) of τ = [Y F]·θ."""
+def design_matrix(robot: FiveBar, s: Samples, smoothing_radps: float, window_s: float = ROW_WINDOW_S):
+    """(A, b): rows of ∫τ dt = [Y F]·θ over windows of `window_s` (half overlapping), motor 2's then
+    motor 5's row per window; windows where a motor reverses (Coulomb friction flips) are left out."""
     gravity = robot.params.gravity_mps2
-    keep = (np.abs(s.w2) >= MIN_SPEED_RADPS) & (np.abs(s.w5) >= MIN_SPEED_RADPS)
-    Y = reg.regressor(robot.geometry, robot.assembly, s.th2[keep], s.th5[keep], s.w2[keep], s.w5[keep],
-                      s.a2[keep], s.a5[keep], gravity)
-    F = reg.friction_regressor(s.w2[keep], s.w5[keep], smoothing_radps)
-    A = np.concatenate([Y, F], axis=2).reshape(-1, Y.shape[2] + F.shape[2])
-    b = np.stack([s.tau2[keep], s.tau5[keep]], axis=1).reshape(-1)
-    return A, b, keep
+    dt = s.dt
+    L = max(2, int(round(window_s / dt)))
+    rows, rhs = [], []
+    for run in s.runs:
+        G, K = reg.momentum_columns(robot.geometry, robot.assembly, run["th2"], run["th5"], run["w2"], run["w5"],
+                                    dt, gravity)
+        n = len(run["th2"])
+        if n < L + 1:
+            continue
+        CK = np.concatenate([np.zeros((1,) + K.shape[1:]), np.cumsum(0.5 * dt * (K[1:] + K[:-1]), axis=0)])
+        u = np.stack([run["u2"][:n - 1], run["u5"][:n - 1]], axis=1)
+        Cu = np.concatenate([np.zeros((1, 2)), np.cumsum(dt * u, axis=0)])
+        w = np.stack([run["w2"], run["w5"]], axis=1)
+        q = np.stack([run["th2"], run["th5"]], axis=1)
+        sg = np.tanh(w / smoothing_radps)
+        Csg = np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 * dt * (sg[1:] + sg[:-1]), axis=0)])
+        sign = np.signbit(w)
+        flips = np.concatenate([np.zeros((1, 2), dtype=int), np.cumsum(sign[1:] != sign[:-1], axis=0)])
+        slow = np.concatenate([[0], np.cumsum(np.any(np.abs(w) < MIN_SPEED_RADPS, axis=1))])
+        a = np.arange(0, n - L, max(1, L // 2))
+        bb = a + L
+        ok = np.all(flips[bb] == flips[a], axis=1) & (slow[bb] == slow[a])
+        a, bb = a[ok], bb[ok]
+        Yw = G[bb] - G[a] - (CK[bb] - CK[a])                        # (m, 2, p)
+        dq, dsg = q[bb] - q[a], Csg[bb] - Csg[a]                    # ∫w dt, ∫tanh(w/ε) dt
+        zero = np.zeros(len(a))
+        Fw = np.stack([np.stack([dq[:, 0], zero, dsg[:, 0], zero], axis=-1),
+                       np.stack([zero, dq[:, 1], zero, dsg[:, 1]], axis=-1)], axis=1)
+        span = L * dt     # rows as mean torques over their window (N·m)
+        rows.append(np.concatenate([Yw, Fw], axis=2).reshape(-1, Yw.shape[2] + 4) / span)
+        rhs.append((Cu[bb] - Cu[a]).reshape(-1) / span)
+    p = len(reg.BASE_NAMES) + (len(reg.GRAVITY_NAMES) if reg.has_gravity(robot.params) else 0) + 4
+    if not rows:
+        return np.zeros((0, p)), np.zeros(0)
+    return np.concatenate(rows), np.concatenate(rhs)
 
 
 def _solve(A, b):
@@ -188,7 +202,7 @@ def fit(samples: Sequence[Samples], robot: FiveBar, smoothing_radps: float = 0.0
     names = reg.BASE_NAMES + (reg.GRAVITY_NAMES if gravity else ()) + FRICTION_NAMES
     fit_parts, cv_parts, all_parts = [], [], []
     for s in samples:
-        A, b, keep = design_matrix(robot, s, smoothing_radps)
+        A, b = design_matrix(robot, s, smoothing_radps)
         cut = 2 * int(round((1.0 - holdout) * (len(b) // 2)))
         fit_parts.append((A[:cut], b[:cut]))
         cv_parts.append((A[cut:], b[cut:]))
@@ -198,7 +212,8 @@ def fit(samples: Sequence[Samples], robot: FiveBar, smoothing_radps: float = 0.0
     rows = len(b)
     if rows < 2 * MIN_ROWS:
         raise IdentificationError(
-            f"{samples[0].source}: only {rows // 2} samples with both motors faster than {MIN_SPEED_RADPS} rad/s "
+            f"{samples[0].source}: only {rows // 2} windows of {ROW_WINDOW_S * 1e3:g} ms with both motors faster than "
+            f"{MIN_SPEED_RADPS} rad/s "
             f"(need {MIN_ROWS}): the log barely moves; record `fivebar-rt run --scenario excite` "
             "(or `simulate --scenario excite --log`) and identify that")
     theta, As, scale, cond = _solve(A, b)
@@ -326,11 +341,12 @@ def identify_logs(paths: Sequence, prior: RobotConfig | None = None, baseline: R
 
 
 def report_text(result: Identification, config: RobotConfig, baseline: RobotConfig | None = None) -> str:
-    lines = [f"identified from {result.rows} samples ({result.seconds:.1f} s of motion), torque: {result.torque_source}",
+    lines = [f"identified from {result.rows} windows of {ROW_WINDOW_S * 1e3:g} ms ({result.seconds:.1f} s of motion), "
+             f"torque: {result.torque_source}",
              f"  condition number of the scaled regressor: {result.condition:.1f} (refused above {COND_LIMIT:g})",
              f"  fit residual: {result.rms_residual_nm:.4g} N·m RMS (torque RMS {result.rms_torque_nm:.3f} N·m); "
              f"cross-validation on the held-out last {HOLDOUT:.0%}: {result.cv_rms_residual_nm:.4g} N·m RMS "
-             f"({result.cv_rows} samples)",
+             f"({result.cv_rows} windows)",
              "  parameter          value          std. error   meaning"]
     for name, v, se in zip(result.names, result.values, result.std_errors):
         meaning = reg.BASE_MEANING.get(name, "friction at the motor (v·w + c·tanh(w/ε), ε = "
@@ -352,7 +368,7 @@ def write_robot_yaml(config: RobotConfig, path, result: Identification, sources:
 
     from .log.writer import plain
     head = [f"# Identified by `fivebar-rt identify` from {', '.join(map(str, sources))}",
-            f"# {result.rows} samples, condition number {result.condition:.1f}, fit residual "
+            f"# {result.rows} windows, condition number {result.condition:.1f}, fit residual "
             f"{result.rms_residual_nm:.4g} N·m RMS, held-out {result.cv_rms_residual_nm:.4g} N·m RMS.",
             "# The dynamics depend only on the base parameters; lg3, lg4, the link masses' ratio and the",
             "# payload (without --baseline) are the prior's (docs/identification.md)."]

@@ -115,3 +115,45 @@ def friction_regressor(w2, w5, smoothing_radps: float) -> np.ndarray:
     zero = np.zeros_like(w2)
     t2, t5 = np.tanh(w2 / smoothing_radps), np.tanh(w5 / smoothing_radps)
     return np.stack([np.stack([w2, zero, t2, zero], axis=-1), np.stack([zero, w5, zero, t5], axis=-1)], axis=1)
+
+
+def momentum_columns(g: kinematics.Geometry, assembly: int, th2, th5, w2, w5, dt: float, gravity=(0.0, 0.0)):
+    """The Lagrangian's terms for the integrated form of τ = Y·β, over one contiguous run of samples.
+
+    Each term ½·β·ẋ² of the kinetic energy has the momentum β·ẋ·∂x/∂q (= ∂T/∂q̇) and the force
+    β·ẋ·d/dt(∂x/∂q) (= ∂T/∂q, by the symmetry of ∂²x/∂q²), so over any time window
+
+        ∫τ dt = Σ β·([ẋ·∂x/∂q] − ∫ẋ·d/dt(∂x/∂q) dt)
+
+    which needs no accelerations. Returns (G, K) of shape (n, 2, 5) (7 with gravity): G the
+    momentum per unit of each parameter at each sample, K the integrand (with gravity's force);
+    d/dt(∂x/∂q) is differenced along the samples (np.gradient, second order).
+    """
+    th2, th5, w2, w5 = (np.asarray(v, dtype=float) for v in (th2, th5, w2, w5))
+    l1, l2, l3, l4, l5 = g
+    c2, s2, c3, s3, c4, s4, c5, s5, _, _, det = links(g, assembly, th2, th5)
+    d32 = -l2 * (c2 * s4 - s2 * c4) / (l3 * det)
+    d35 = l5 * (c5 * s4 - s5 * c4) / (l3 * det)
+    d42 = -l2 * (c2 * s3 - s2 * c3) / (l4 * det)
+    d45 = l5 * (c5 * s3 - s5 * c3) / (l4 * det)
+    j11, j12 = -l2 * s2 - l3 * s3 * d32, -l3 * s3 * d35
+    j21, j22 = l2 * c2 + l3 * c3 * d32, l3 * c3 * d35
+    w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
+    vx, vy = j11 * w2 + j12 * w5, j21 * w2 + j22 * w5
+
+    def rate(x):
+        return np.gradient(x, dt)
+
+    gx, gy = gravity
+    zero = np.zeros_like(th2)
+    G2 = [w2, zero, w3 * d32, w4 * d42, j11 * vx + j21 * vy]
+    G5 = [zero, w5, w3 * d35, w4 * d45, j12 * vx + j22 * vy]
+    K2 = [zero, zero, w3 * rate(d32), w4 * rate(d42), rate(j11) * vx + rate(j21) * vy + j11 * gx + j21 * gy]
+    K5 = [zero, zero, w3 * rate(d35), w4 * rate(d45), rate(j12) * vx + rate(j22) * vy + j12 * gx + j22 * gy]
+    if gx or gy:
+        G2 += [zero, zero]
+        G5 += [zero, zero]
+        K2 += [gy * c2 - gx * s2, zero]
+        K5 += [zero, gy * c5 - gx * s5]
+    return (np.stack([np.stack(G2, axis=-1), np.stack(G5, axis=-1)], axis=1),
+            np.stack([np.stack(K2, axis=-1), np.stack(K5, axis=-1)], axis=1))

@@ -28,7 +28,7 @@ FILTER_ORDER = 4
 MIN_SPEED_RADPS = 0.05       # windows with a slower motor are dropped: friction is ill-defined there
 ROW_WINDOW_S = 0.05          # each regression row integrates the dynamics over this long
 HOLDOUT = 0.2                # the last fifth of each log is the cross-validation part
-COND_LIMIT = 200.0           # refuse above this (column-scaled regressor); excite: docs/identification.md
+COND_LIMIT = 30.0            # refuse above this (column-scaled regressor): a circle is 46, excite 5.6 (docs/identification.md)
 MIN_ROWS = 200                # windows
 
 
@@ -155,17 +155,17 @@ def design_matrix(robot: FiveBar, s: Samples, smoothing_radps: float, window_s: 
         n = len(run["th2"])
         if n < L + 1:
             continue
-        CK = np.concatenate([np.zeros((1,) + K.shape[1:]), np.cumsum(0.5 * dt * (K[1:] + K[:-1]), axis=0)])
+        CK = _integral(K, dt)
         u = np.stack([run["u2"][:n - 1], run["u5"][:n - 1]], axis=1)
         Cu = np.concatenate([np.zeros((1, 2)), np.cumsum(dt * u, axis=0)])
         w = np.stack([run["w2"], run["w5"]], axis=1)
         q = np.stack([run["th2"], run["th5"]], axis=1)
         sg = np.tanh(w / smoothing_radps)
-        Csg = np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 * dt * (sg[1:] + sg[:-1]), axis=0)])
+        Csg = _integral(sg, dt)
         sign = np.signbit(w)
         flips = np.concatenate([np.zeros((1, 2), dtype=int), np.cumsum(sign[1:] != sign[:-1], axis=0)])
         slow = np.concatenate([[0], np.cumsum(np.any(np.abs(w) < MIN_SPEED_RADPS, axis=1))])
-        a = np.arange(0, n - L, max(1, L // 2))
+        a = np.arange(2, n - L - 2, max(1, L // 2))   # not the ends, where `derivative` is second order
         bb = a + L
         ok = np.all(flips[bb] == flips[a], axis=1) & (slow[bb] == slow[a])
         a, bb = a[ok], bb[ok]
@@ -181,6 +181,13 @@ def design_matrix(robot: FiveBar, s: Samples, smoothing_radps: float, window_s: 
     if not rows:
         return np.zeros((0, p)), np.zeros(0)
     return np.concatenate(rows), np.concatenate(rhs)
+
+
+def _integral(x, dt: float) -> np.ndarray:
+    """∫x dt from the first sample to each one, along axis 0: the trapezoid rule with its end
+    correction −dt²/12·ẋ (Gregory), which telescopes over a window: fourth order."""
+    trapezoid = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(0.5 * dt * (x[1:] + x[:-1]), axis=0)])
+    return trapezoid - dt * dt / 12.0 * reg.derivative(x, dt)
 
 
 def _solve(A, b):

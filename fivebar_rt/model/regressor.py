@@ -127,7 +127,7 @@ def momentum_columns(g: kinematics.Geometry, assembly: int, th2, th5, w2, w5, dt
 
     which needs no accelerations. Returns (G, K) of shape (n, 2, 5) (7 with gravity): G the
     momentum per unit of each parameter at each sample, K the integrand (with gravity's force);
-    d/dt(∂x/∂q) is differenced along the samples (np.gradient, second order).
+    d/dt(∂x/∂q) is differenced along the samples (`derivative`, fourth order).
     """
     th2, th5, w2, w5 = (np.asarray(v, dtype=float) for v in (th2, th5, w2, w5))
     l1, l2, l3, l4, l5 = g
@@ -142,7 +142,7 @@ def momentum_columns(g: kinematics.Geometry, assembly: int, th2, th5, w2, w5, dt
     vx, vy = j11 * w2 + j12 * w5, j21 * w2 + j22 * w5
 
     def rate(x):
-        return np.gradient(x, dt)
+        return derivative(x, dt)
 
     gx, gy = gravity
     zero = np.zeros_like(th2)
@@ -157,3 +157,12 @@ def momentum_columns(g: kinematics.Geometry, assembly: int, th2, th5, w2, w5, dt
         K5 += [zero, gy * c5 - gx * s5]
     return (np.stack([np.stack(G2, axis=-1), np.stack(G5, axis=-1)], axis=1),
             np.stack([np.stack(K2, axis=-1), np.stack(K5, axis=-1)], axis=1))
+
+
+def derivative(x, dt: float) -> np.ndarray:
+    """d/dt of samples x along axis 0: fourth-order central differences (second order at the two
+    samples at each end, which `identify` leaves out of its windows)."""
+    d = np.gradient(x, dt, axis=0, edge_order=2)
+    if len(x) > 4:
+        d[2:-2] = (x[:-4] - 8.0 * x[1:-3] + 8.0 * x[3:-1] - x[4:]) / (12.0 * dt)
+    return d

@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     print("| case | masses | inertias | Coulomb | viscous | tool | cond | worst base err | friction est. (v2 v5 c2 c5) "
           "| payload est. | CTC RMS nominal → identified (mm) | ok |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    passed = 0
+    passed, worst = 0, []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for i in range(args.cases):
@@ -112,15 +112,17 @@ def main(argv=None) -> int:
             r = case(plant, args.controller, tmp)
             ok = r["ok_base"] and r["ok_friction"] and r["ok_payload"] and r["ok_ratio"]
             passed += ok
+            worst.append(r["base_err"])
             fr = " ".join(f"{e:.4f}" for e, _ in r["friction"])
             print(f"| {i} | {plant.mass_scale:.3f} | {plant.inertia_scale:.3f} | {plant.coulomb_nm:.4f} | "
-                  f"{plant.viscous_nms:.4f} | {plant.payload_kg:.3f} | {r['cond']:.1f} | {r['base_err'].max():.2%} | "
+                  f"{plant.viscous_nms:.4f} | {plant.payload_kg:.3f} | {r['cond']:.1f} | {r['base_err'].max():.2%} ({reg.BASE_NAMES[int(np.argmax(r['base_err']))].split('_')[0]}) | "
                   f"{fr} | {r['payload'][0]:.4f} | {r['nominal_mm']:.4f} → {r['identified_mm']:.4f} "
                   f"({r['identified_mm'] / r['nominal_mm']:.3f}×) | "
                   f"{'yes' if ok else 'NO: ' + ','.join(k[3:] for k in r if k.startswith('ok_') and not r[k])} |",
                   flush=True)
         cpu, wall = timing(tmp, args.controller)
-    print(f"\n{passed}/{args.cases} cases meet every target")
+    print(f"\n{passed}/{args.cases} cases meet every target; worst base-parameter error per parameter: "
+          + ", ".join(f"{n.split('_')[0]} {e:.2%}" for n, e in zip(reg.BASE_NAMES, np.max(worst, axis=0))))
     print(f"identify of a 30 s, 1 kHz log: {cpu:.2f} s CPU ({wall:.2f} s wall)")
     return 0 if passed == args.cases else 1
 

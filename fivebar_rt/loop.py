@@ -73,7 +73,7 @@ class Daemon:
         self.out = out or (lambda text: print(text, file=sys.stderr, flush=True))
         self.period_s = 1.0 / config.loop.rate_hz
         self.duration_s = duration_s if duration_s is not None else config.trajectory.duration_s
-        self.robot = FiveBar(config.robot.robot)
+        self.robot = FiveBar.from_config(config.robot)   # with the robot file's friction (fed forward by the laws)
         self.path = Path(config.trajectory.path)
         self.guard = Guard(config.safety)
         self.clock = DeadlineClock(self.period_s)

@@ -65,6 +65,29 @@ def test_regressor_agrees_with_the_finite_difference_lagrangian():
         assert acc == pytest.approx([a2, a5], rel=1e-5, abs=1e-4)
 
 
+def test_the_models_six_lumped_constants_span_five_directions():
+    # the model's torque per unit of each `Inertia` constant (jm2, jm5, i3, i4, k3, k4): rank 5, the
+    # null direction a point mass moved between the tips of links 3 and 4 (l² weights, opposite signs)
+    from fivebar_rt.model import dynamics
+    robot = FiveBar(TABLE1)
+    rng = np.random.default_rng(5)
+    rows = []
+    for th2, th5, w2, w5, a2, a5 in zip(*random_states(rng, 200, spread=0.15)):
+        links = kinematics.link_state(robot.geometry, th2, th5, robot.assembly)
+        for axis in (0, 1):
+            row = []
+            for j in range(6):
+                m11, m12, m22, h2, h5 = dynamics.mass_and_bias(
+                    robot.geometry, dynamics.Inertia(*np.eye(12)[j]), links, w2, w5)
+                row.append((m11 * a2 + m12 * a5 + h2, m12 * a2 + m22 * a5 + h5)[axis])
+            rows.append(row)
+    _, sv, vt = np.linalg.svd(np.array(rows))
+    assert sv[4] > 1e-3 * sv[0] and sv[5] < 1e-12 * sv[0]
+    l2 = 0.25 ** 2
+    null = np.array([l2, -l2, l2, -l2, l2, -l2]) / np.sqrt(6 * l2 * l2)
+    assert abs(vt[5] @ null) == pytest.approx(1.0, abs=1e-9)
+
+
 def test_the_base_parameters_are_all_the_dynamics_depend_on():
     # A point mass at P moved from the payload onto link 4 (its mass, centre and inertia change)
     # leaves the base parameters and the dynamics unchanged: the payload is not identifiable alone.

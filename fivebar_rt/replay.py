@@ -683,7 +683,7 @@ def closed_loop_plant(plant_config, period_s: float, th2: float, th5: float, w2:
     notes = []
     for name in ("viscous_nms", "coulomb_nm"):
         a, b = getattr(f, name)
-        if abs(a - b) > 0.1 * max(abs(a), abs(b), 1e-12):
+        if abs(a - b) > max(0.1 * max(abs(a), abs(b)), 1e-3):   # 1e-3: below what a fit resolves
             notes.append(f"the plant's {name} differs by axis ({a:.4g}, {b:.4g}); simulated with their mean")
     return plant, notes
 
@@ -774,8 +774,11 @@ def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | Non
 
 
 def _closed_loop_metrics(data, tracking) -> TrackingMetrics:
-    """`tracking_metrics` over the tracking cycles (converged window: their second half)."""
-    return tracking_metrics({k: np.asarray(v)[tracking] for k, v in data.items()})
+    """`tracking_metrics` over the tracking cycles (converged window: their second half), times from
+    the start of tracking (as the logged side's)."""
+    part = {k: np.asarray(v)[tracking] for k, v in data.items()}
+    part["t"] = part["t"] - part["t"][0]
+    return tracking_metrics(part)
 
 
 def logged_closed_loop_metrics(log: Log) -> TrackingMetrics:
@@ -783,4 +786,6 @@ def logged_closed_loop_metrics(log: Log) -> TrackingMetrics:
     mask = tracking_mask(log)
     if not np.any(mask):
         raise LogError(f"{log.paths[0]}: no tracking phase to compare a closed-loop what-if with")
-    return tracking_metrics(tracking_data(log, _selector(mask)))
+    data = tracking_data(log, _selector(mask))
+    data["t"] = data["t"] - data["t"][0]
+    return tracking_metrics(data)

@@ -373,7 +373,7 @@ def report_text(result: Identification, config: RobotConfig, baseline: RobotConf
 def write_robot_yaml(config: RobotConfig, path, result: Identification, sources: Sequence) -> None:
     import yaml
 
-    from .log.writer import plain
+    from .log.sink import plain
     head = [f"# Identified by `fivebar-rt identify` from {', '.join(map(str, sources))}",
             f"# {result.rows} windows, condition number {result.condition:.1f}, fit residual "
             f"{result.rms_residual_nm:.4g} N·m RMS, held-out {result.cv_rms_residual_nm:.4g} N·m RMS.",

@@ -113,14 +113,10 @@ class MotorParams:
 class MotorFriction:
     """Friction at the motors (axis 2, axis 5): v·w + c·tanh(w/ε), as `fivebar-rt identify` writes it.
     All zero (the default) = no friction in the model: the control laws are then exactly the paper's."""
-    viscous_nms: tuple[float, float] = (0.0, 0.0)
-    coulomb_nm: tuple[float, float] = (0.0, 0.0)
-    coulomb_smoothing_radps: float = checked(0.01, positive, "a positive speed (rad/s) over which friction changes sign")
-
-    def __post_init__(self):
-        for name in ("viscous_nms", "coulomb_nm"):
-            if min(getattr(self, name)) < 0.0:
-                raise ValueError(f"friction.{name} must be ≥ 0 on both axes, got {list(getattr(self, name))}")
+    viscous_nms: tuple[float, float] = checked((0.0, 0.0), Range(0.0, 1.0, "N·m·s/rad"), "a viscous coefficient, each")
+    coulomb_nm: tuple[float, float] = checked((0.0, 0.0), Range(0.0, 3.0, "N·m"), "a Coulomb torque, each")
+    coulomb_smoothing_radps: float = checked(0.01, Range(0.0, 1.0, "rad/s", low_open=True),
+                                             "a speed over which friction changes sign")
 
     @property
     def active(self) -> bool:

@@ -5,9 +5,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import console
 from .config import CONFIG_DIR, ConfigError
 
 EXIT_USAGE = 2
+EXIT_BROKEN_PIPE = 141      # 128 + SIGPIPE: what the shell shows for a tool whose reader went away
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -19,6 +21,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 class UserError(Exception):
     """A mistake in what the user asked for: one line, no traceback."""
+
+
+def _need_plot(args) -> None:
+    """--plot: matplotlib (the `plot` extra) is checked before any work, not after it."""
+    if getattr(args, "plot", None):
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise UserError("--plot needs matplotlib, which is not installed: pip install 'fivebar_rt[plot]'") from None
 
 
 def _progress(label: str):
@@ -45,6 +56,7 @@ def cmd_simulate(args) -> int:
     if args.list:
         print("\n".join(scenario_names()))
         return 0
+    _need_plot(args)
     robot = load_robot_config(args.robot)
     controllers = load_controllers(args.controllers)
     scenario = load_scenario(args.scenario)
@@ -90,6 +102,7 @@ def cmd_replay(args) -> int:
     from .replay import (SUMMARY_FIELDS, load_log, plot_run, rerun, rerun_text, run_config, summarize,
                          summary_text, tracking_data, tracking_mask, what_if_columns, what_if_table, write_csv)
 
+    _need_plot(args)
     sets = [_parse_set(text) for text in args.set or ()]
     names = list(dict.fromkeys(args.controller or ()))
     reading = _progress(f"reading {' '.join(map(str, args.files))}")   # the reader reports no progress:
@@ -248,7 +261,7 @@ def cmd_run(args) -> int:
         plant = scenario.plant
     outcome, summary = run(config, sim=args.sim, plant=plant, duration_s=args.duration,
                            log_path=args.log or config.log.path, socket_path=args.socket or CONFIGURED)
-    print(summary)
+    console.out(summary)        # a closed stdout costs the summary line, never the run's exit code
     return outcome.exit_code
 
 
@@ -474,11 +487,37 @@ def add_bus_budget(sub) -> None:
     p.set_defaults(func=cmd_bus_budget)
 
 
+# --- config export ---------------------------------------------------------------------
+def cmd_config_export(args) -> int:
+    from .config_export import ExportError, export_config
+
+    try:
+        written = export_config(args.config, args.dir, force=args.force)
+    except ExportError as exc:
+        raise UserError(f"config export: {exc}") from None
+    for path in written:
+        print(f"wrote {path}")
+    print(f"check it: fivebar-rt check-config {written[0]}; use it: fivebar-rt run --config {written[0]}")
+    return 0
+
+
+def add_config(sub) -> None:
+    p = sub.add_parser("config", help="start a site config: `config export DIR`")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    e = actions.add_parser("export", help="write a self-contained copy of a daemon config (the shipped one by "
+                                          "default) and the files it refers to into DIR")
+    e.add_argument("dir", metavar="DIR", help="target directory (created if missing)")
+    e.add_argument("--config", default=str(CONFIG_DIR / "fivebar.yaml"), help="daemon YAML to copy (default: %(default)s)")
+    e.add_argument("--force", action="store_true", help="overwrite files that exist in DIR")
+    e.set_defaults(func=cmd_config_export)
+
+
 # --- entry point ---------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="fivebar-rt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay):
+    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay,
+                add_config):
         add(sub)
     return parser
 
@@ -493,16 +532,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (ConfigError, UserError, TrajectoryError, LogError) as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
+        console.err(f"fivebar-rt: error: {exc}")
         return EXIT_USAGE
     except FieldbusError as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
+        console.err(f"fivebar-rt: error: {exc}")
         return 3
     except SimulationDiverged as exc:
-        print(f"fivebar-rt: {exc}", file=sys.stderr)
+        console.err(f"fivebar-rt: {exc}")
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:     # `fivebar-rt simulate --list | head`: the reader has gone, end quietly
+        console.silence(sys.stdout)
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

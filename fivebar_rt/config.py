@@ -8,6 +8,7 @@ what was expected. The CLI turns that into one line on stderr and exit 2.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import types
 import typing
@@ -16,8 +17,13 @@ from typing import Any, Mapping
 
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "config"
+# The shipped config/ and drivers/ travel in the package as fivebar_rt/data/{config,drivers}: symlinks to the
+# repository's top-level folders (the source of truth) in a checkout or an editable install, copies in a wheel.
+# Both keep fivebar.yaml's `../drivers/...` pointing at the shipped drive profile.
+DATA_DIR = Path(str(importlib.resources.files("fivebar_rt") / "data")).resolve()
+CONFIG_DIR = (DATA_DIR / "config").resolve()
+DRIVERS_DIR = (DATA_DIR / "drivers").resolve()
+REPO_ROOT = Path(__file__).resolve().parent.parent     # a checkout's top level (tests, benchmarks); not in a wheel
 
 
 class ConfigError(Exception):

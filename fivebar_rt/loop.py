@@ -17,12 +17,11 @@ import math
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
-from . import __version__, notify
+from . import __version__, console, notify
 from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
@@ -70,7 +69,7 @@ class Daemon:
         self.bus_text = str(dict(config.bus))      # run() says "simulated drives" in --sim
         self.calibration_note = calibration_note
         self.started_ns = time.monotonic_ns()
-        self.out = out or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.out = out or console.err
         self.period_s = 1.0 / config.loop.rate_hz
         self.duration_s = duration_s if duration_s is not None else config.trajectory.duration_s
         self.robot = FiveBar(config.robot.robot)
@@ -464,7 +463,7 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
     """
     from .ops.calibration import CalibrationError, calibrated_axes, check_positions, invalidate, now_text
 
-    say = out or (lambda text: print(text, file=sys.stderr, flush=True))
+    say = out or console.err
     period_s = 1.0 / config.loop.rate_hz
     log = bus = master = drives = server = None
     try:

@@ -98,12 +98,16 @@ def plot_run(data, path, title: str = "") -> None:
 
     t = np.asarray(data["t"])
     fig, (ax_xy, ax_err, ax_tau) = plt.subplots(1, 3, figsize=(15, 4.5))
-    ax_xy.plot(np.asarray(data["x_ref"]) * 1e3, np.asarray(data["y_ref"]) * 1e3, "k--", lw=1, label="desired")
-    ax_xy.plot(np.asarray(data["x"]) * 1e3, np.asarray(data["y"]) * 1e3, "C0", lw=1.2, label="actual")
+    # "desired" on top of "actual" (which covers it once tracking converges), dashed so both show
+    ax_xy.plot(np.asarray(data["x"]) * 1e3, np.asarray(data["y"]) * 1e3, "C0", lw=1.6, label="actual", zorder=2)
+    ax_xy.plot(np.asarray(data["x_ref"]) * 1e3, np.asarray(data["y_ref"]) * 1e3, "k--", lw=1, label="desired",
+               zorder=3)
     ax_xy.set(xlabel="x (mm)", ylabel="y (mm)", aspect="equal", title="path")
     ax_xy.legend(loc="best")
-    ax_err.semilogy(t, np.maximum(task_error_m(data) * 1e3, 1e-4), "C3", lw=1)
-    ax_err.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    ax_err.semilogy(t, np.maximum(task_error_m(data) * 1e3, 1e-4), "C3", lw=1, label="error")
+    ax_err.axhline(CONVERGED_TOL_M * 1e3, color="0.5", lw=0.8, ls=":",
+                   label=f"{CONVERGED_TOL_M * 1e3:g} mm (the \"time to within 1 mm\" threshold)")
+    ax_err.legend(loc="best")
     ax_err.set(xlabel="t (s)", ylabel="task-space error (mm)", title="error")
     ax_tau.plot(t, data["tau2"], lw=0.8, label="T2")
     ax_tau.plot(t, data["tau5"], lw=0.8, label="T5")

@@ -121,12 +121,12 @@ def profile_budget(profile, axes: int = 2, bitrate: int = 1_000_000, rate_hz: fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fivebar_rt.config import ConfigError, REPO_ROOT
+    from fivebar_rt.config import DRIVERS_DIR, ConfigError
 
     from .profile import load_profile
 
     parser = argparse.ArgumentParser(prog="python -m fivebar_rt.fieldbus.budget", description=__doc__.split("\n")[0])
-    parser.add_argument("--profile", default=str(REPO_ROOT / "drivers/delta_asda/profile.yaml"))
+    parser.add_argument("--profile", default=str(DRIVERS_DIR / "delta_asda/profile.yaml"))
     parser.add_argument("--rate", type=float, default=1000.0, help="cycle rate (Hz)")
     parser.add_argument("--bitrate", type=int, default=1_000_000, help="bit/s")
     parser.add_argument("--axes", type=int, default=2)

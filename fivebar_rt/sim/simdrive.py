@@ -25,12 +25,13 @@ import sys
 import threading
 from pathlib import Path
 
-from fivebar_rt.config import ConfigError, from_mapping, load_yaml
+from fivebar_rt.config import CONFIG_DIR, ConfigError, from_mapping, load_yaml
 from fivebar_rt.fieldbus import AxisConfig, FieldbusError, load_profile, open_bus, override_bus
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, metavar="FILE", help="daemon config (bus, drive_profile, axes)")
+    parser.add_argument("--config", default=str(CONFIG_DIR / "fivebar.yaml"), metavar="FILE",
+                        help="daemon config: bus, drive_profile, axes (default: %(default)s)")
     parser.add_argument("--bus", metavar="INTERFACE:CHANNEL",
                         help="override the config's bus, e.g. socketcan:vcan0 or remote:ws://127.0.0.1:54701/")
     parser.add_argument("--quiet", action="store_true", help="no start/stop lines on stderr")

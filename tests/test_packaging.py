@@ -1,0 +1,69 @@
+"""The package as its users install it: a wheel built by `python -m build` (sdist, then the wheel from the
+sdist, as a release is made) or a plain `pip install .`, each in a fresh venv, run from a directory that is
+not the checkout with no --config: the shipped config and drive profile must come from the installed
+package. Slow (a build and two installs), and run by CI like every other test."""
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fivebar_rt.config import REPO_ROOT
+
+pytestmark = pytest.mark.slow
+pytest.importorskip("build")
+
+
+def _run(cmd, cwd, timeout=600):
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    result = subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True,
+                            timeout=timeout)
+    assert result.returncode == 0, f"{cmd}: exit {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def _fresh_venv(path: Path) -> Path:
+    venv.EnvBuilder(with_pip=True).create(path)
+    return path / "bin"
+
+
+def _check_installed(bindir: Path, workdir: Path) -> None:
+    """From `workdir`: the package is the venv's, `run --sim` needs no --config, `config export` stands alone."""
+    where = _run([bindir / "python", "-c", "import fivebar_rt.config as c; print(c.__file__); print(c.CONFIG_DIR)"],
+                 workdir).stdout.split()
+    assert all(Path(p).is_relative_to(bindir.parent) for p in where), where   # not the checkout
+    run = _run([bindir / "fivebar-rt", "run", "--sim", "--duration", "2", "--socket", workdir / "control.sock"],
+               workdir, timeout=120)
+    assert run.stdout.startswith("stopped: duration reached (exit code 0)"), (run.stdout, run.stderr)
+    assert "tracked 2.00 s" in run.stdout, run.stdout
+    export = _run([bindir / "fivebar-rt", "config", "export", workdir / "site"], workdir)
+    assert (workdir / "site/drivers/delta_asda/delta_asda.eds").is_file(), export.stdout
+    data = yaml.safe_load((workdir / "site/fivebar.yaml").read_text())
+    assert data["drive_profile"] == "drivers/delta_asda/profile.yaml"
+    moved = workdir / "moved"
+    (workdir / "site").rename(moved)                     # self-contained: works wherever it is put
+    check = _run([bindir / "fivebar-rt", "check-config", moved / "fivebar.yaml"], workdir)
+    assert check.stdout.startswith(f"{moved / 'fivebar.yaml'}: ok (daemon")
+
+
+def test_built_wheel_runs_from_any_directory(tmp_path):
+    dist = tmp_path / "dist"
+    _run([sys.executable, "-m", "build", "--outdir", dist, REPO_ROOT], tmp_path)
+    wheels = list(dist.glob("fivebar_rt-*.whl"))
+    assert len(wheels) == 1, list(dist.iterdir())
+    bindir = _fresh_venv(tmp_path / "venv")
+    _run([bindir / "pip", "install", "--quiet", wheels[0]], tmp_path)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    _check_installed(bindir, work)
+
+
+def test_plain_pip_install_runs_from_any_directory(tmp_path):
+    bindir = _fresh_venv(tmp_path / "venv")
+    _run([bindir / "pip", "install", "--quiet", REPO_ROOT], tmp_path)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    _check_installed(bindir, work)

@@ -30,7 +30,7 @@ from .fieldbus import CiA402State, FieldbusError, Master, emcy_text, open_bus
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
 from .model import FiveBar
 from .ops.protocol import encode_reply
-from .rt import DeadlineClock, TimingStats, apply_realtime, gc_frozen
+from .rt import DeadlineClock, TimingStats, apply_realtime, cpu_latency_limit, gc_frozen
 from .safety import Fault, FaultClass, Guard
 from .trajectory import JointTrajectory, Path, TrajectoryError, check_workspace, joint_trajectory, point_to_point
 
@@ -125,7 +125,9 @@ class Daemon:
         self._enter(Phase.NONE)
         self._event("state", "enabling drives")
         enable_deadline = round(self.config.loop.enable_timeout_s * self.config.loop.rate_hz)
-        with gc_frozen():
+        with gc_frozen(), cpu_latency_limit(0) as latency_refused:    # no slow idle states while running
+            if latency_refused:
+                self.out(f"fivebar-rt: warning: {latency_refused}")
             self.clock.start()
             while True:
                 self._cycle()

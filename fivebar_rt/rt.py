@@ -14,6 +14,7 @@ import dataclasses
 import errno
 import gc
 import os
+import resource
 import struct
 import time
 from array import array
@@ -61,7 +62,10 @@ def apply_realtime(priority: int | None, cpus: tuple[int, ...] | None,
     """Make the calling thread real-time as far as it is permitted.
 
     - `cpus`: pin the calling thread to these CPUs (None: leave as is).
-    - `priority`: SCHED_FIFO at this priority, 1..99 (None: leave as is).
+    - `priority`: SCHED_FIFO at this priority (None: leave as is), clamped
+      to SCHED_FIFO's range (1..99) and to RLIMIT_RTPRIO when that is set
+      (> 0): with CAP_SYS_NICE the kernel would not hold us to the limit, so
+      the code does (a warning says so).
     - `lock_memory`: mlockall(MCL_CURRENT | MCL_FUTURE), so no page fault
       stalls a cycle (needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK).
     - Always: timer slack 1 ns (the default 50 µs slack is added to every
@@ -85,12 +89,25 @@ def apply_realtime(priority: int | None, cpus: tuple[int, ...] | None,
     if failure:
         warnings.append(f"timer slack not reduced to 1 ns: {failure}")
     if priority is not None:
+        priority = _clamped_priority(priority, warnings)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         except OSError as exc:
             warnings.append(f"SCHED_FIFO priority {priority} not applied: {_reason(exc)} "
                             "(needs CAP_SYS_NICE or LimitRTPRIO)")
     return warnings
+
+
+def _clamped_priority(priority: int, warnings: list[str]) -> int:
+    low, high = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    limit, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    bound, why = high, f"SCHED_FIFO's range {low}..{high}"
+    if limit != resource.RLIM_INFINITY and 0 < limit < high:
+        bound, why = limit, f"RLIMIT_RTPRIO {limit} (LimitRTPRIO=)"
+    clamped = min(max(priority, low), bound)
+    if clamped != priority:
+        warnings.append(f"SCHED_FIFO priority {priority} clamped to {clamped}: {why}")
+    return clamped
 
 
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"

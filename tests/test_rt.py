@@ -301,3 +301,33 @@ def test_cpu_latency_limit_holds_the_request_while_open():
         assert warning is None
         assert current_limit_us() == min(before, 123)   # the kernel keeps the lowest request
     assert current_limit_us() == before
+
+
+CAP_SYS_RESOURCE = 24
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not has_capabilities(CAP_SYS_RESOURCE),
+                    reason="needs root with CAP_SYS_RESOURCE to set the limits before dropping root")
+def test_limits_without_capabilities_give_sched_fifo_clamped_to_rlimit_rtprio():
+    # How the systemd unit runs the daemon: no capability, only LimitRTPRIO=.
+    out = run_child(DROP_PRIVILEGES.replace("RLIMIT_RTPRIO, (0, 0))", "RLIMIT_RTPRIO, (20, 20))") + """
+        warnings = rt.apply_realtime(50, None, False)
+        print(json.dumps({"warnings": warnings, "policy": os.sched_getscheduler(0),
+                          "priority": os.sched_getparam(0).sched_priority}))
+    """)
+    assert out["warnings"] == ["SCHED_FIFO priority 50 clamped to 20: RLIMIT_RTPRIO 20 (LimitRTPRIO=)"]
+    assert (out["policy"], out["priority"]) == (os.SCHED_FIFO, 20)
+
+
+@pytest.mark.skipif(not has_capabilities(CAP_SYS_NICE), reason="needs CAP_SYS_NICE")
+@pytest.mark.parametrize("asked, applied", [(1000, 99), (0, 1), (-5, 1)])
+def test_priority_outside_sched_fifo_range_is_clamped_with_a_warning(asked, applied):
+    out = run_child(f"""
+        import json, os, resource
+        from fivebar_rt import rt
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, resource.getrlimit(resource.RLIMIT_RTPRIO)[1]))
+        warnings = rt.apply_realtime({asked}, None, False)
+        print(json.dumps({{"warnings": warnings, "priority": os.sched_getparam(0).sched_priority}}))
+    """)
+    assert out == {"warnings": [f"SCHED_FIFO priority {asked} clamped to {applied}: SCHED_FIFO's range 1..99"],
+                   "priority": applied}

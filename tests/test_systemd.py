@@ -52,10 +52,45 @@ def test_service_keeps_its_safety_settings():
     assert service["Type"] == "notify" and service["NotifyAccess"] == "main"
     assert service["Restart"] == "no"                 # never back into motion by itself
     assert service["User"] == "fivebar" and service["NoNewPrivileges"] == "yes"
-    for key in ("AmbientCapabilities", "CapabilityBoundingSet"):
-        assert set(service[key].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
-    assert service["LimitMEMLOCK"] == "infinity"
+    # SCHED_FIFO and mlockall from the limits alone, which the kernel then holds the daemon to
+    assert service["CapabilityBoundingSet"] == "" and "AmbientCapabilities" not in service
+    assert service["LimitMEMLOCK"] == "infinity" and service["LimitRTPRIO"] == "90"
     assert "RestrictRealtime" not in service          # it would forbid SCHED_FIFO
+    assert "PrivateUsers" not in service              # the limits must hold in the host's user namespace
+
+
+def _exposure(unit: Path) -> float:
+    done = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    line = next(line for line in done.stdout.splitlines() if "Overall exposure level" in line)
+    return float(line.split(":")[1].split()[0])
+
+
+def _installed_copy(tmp_path: Path, *dropins: str) -> Path:
+    tmp_path.mkdir(exist_ok=True)
+    unit = tmp_path / "fivebar-rt.service"
+    unit.write_text((SYSTEMD_DIR / "fivebar-rt.service").read_text())
+    if dropins:
+        (tmp_path / "fivebar-rt.service.d").mkdir()
+        for name in dropins:
+            (tmp_path / "fivebar-rt.service.d" / name).write_text((SYSTEMD_DIR / "dropins" / name).read_text())
+    return unit
+
+
+@needs_systemd_analyze
+def test_service_exposure_is_at_most_2_5(tmp_path):
+    # 3.9 before the system call filter, the device list, ProtectProc= and dropping AF_INET and the capabilities
+    assert _exposure(_installed_copy(tmp_path)) <= 2.5
+
+
+@needs_systemd_analyze
+def test_development_dropin_adds_only_localhost_ip(tmp_path):
+    dropin = unit_settings("dropins/development-remote-bus.conf")["Service"]
+    assert dict(dropin) == {"RestrictAddressFamilies": "AF_INET AF_INET6", "IPAddressAllow": "localhost"}
+    production = _exposure(_installed_copy(tmp_path / "a"))
+    development = _exposure(_installed_copy(tmp_path / "b", "development-remote-bus.conf"))
+    assert production < development <= 2.5
 
 
 @pytest.mark.skipif(shutil.which("systemd-sysusers") is None, reason="systemd-sysusers not installed")

@@ -137,7 +137,7 @@ def main(argv=None):
             "fig4-circle-mismatch (on the path, the estimates learning: the loop's common case). The baselines "
             "(first two rows) are measured in the same run: a bare Python function of 60 float multiply-adds "
             "(how fast this interpreter is right now), and one numpy 2×2 solve (a numpy version of the law "
-            "would pay at least two of those per cycle: DESIGN §7).",
+            "would pay at least two of those per cycle: docs/architecture.md §5).",
             "",
             text,
             "",

@@ -7,7 +7,7 @@ Cases, in one process, one after the other:
      with the same real-time settings the daemon applies (SCHED_FIFO, mlockall);
   2. the daemon tracking a circle, simulated drives answering on the loop's thread (`run --sim`);
   3. the same with the simulated drives served by their own thread in this process
-     (what DESIGN §7 warns about: a thread holding the GIL delays the loop's wake);
+     (what docs/architecture.md §5 warns about: a thread holding the GIL delays the loop's wake);
   4. the baseline again (the VM's jitter drifts; the mean of 1 and 4 is the reference).
 Writes docs/loop-timing.md unless --no-write.
 """
@@ -123,7 +123,7 @@ def main(argv=None):
             "queue, so 'wait' and the send inside 'compute' are mostly python-can's in-process transport "
             "(and the simulated drives' physics). 'total' also holds the two RPDO sends. "
             "Overruns are attributed by `rt.TimingStats`: a late wake when the cycle would have fitted "
-            "had it woken on time (the VM host pausing the vCPU, DESIGN §7), else a slow cycle.", ""]))
+            "had it woken on time (the VM host pausing the vCPU, docs/architecture.md §5), else a slow cycle.", ""]))
         print(f"wrote {DOC}")
 
 

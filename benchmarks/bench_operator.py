@@ -13,7 +13,7 @@ through five windows of --seconds each:
   3. idle again;
   4. the same hammer, served instead by a thread of the daemon process that
      sleeps in poll() and answers with the same handler: the design the
-     daemon rejects (DESIGN §7: a thread holding the GIL delays the loop);
+     daemon rejects (docs/architecture.md §5: a thread holding the GIL delays the loop);
   5. idle again (the VM's jitter drifts: compare 2 and 4 with their neighbours).
 
 The first 0.5 s of each window are left out (a window's start is a switch).

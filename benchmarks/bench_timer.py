@@ -290,7 +290,7 @@ def document(results: dict, overhead: dict, args: argparse.Namespace, command: s
         "## Reading the figures",
         "",
         "- This is a 2-core VM: the host pauses a vCPU for milliseconds every so often "
-        "(DESIGN §7), which sets the max column for every case, cyclictest included. "
+        "(docs/architecture.md §5), which sets the max column for every case, cyclictest included. "
         "Compare cases within one run; the absolute values move from run to run.",
         "- A relative `time.sleep` loop also drifts: each period is the sleep plus the lateness "
         "plus the loop's work. `DeadlineClock` sleeps to absolute deadlines on one grid, so "

@@ -27,7 +27,7 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   s_range_radps: 3.0     # S: slope 1.5·k_f/S = 1.9 N·m per rad/s at s = 0 (SMC's k/Φ: 2.0)
   sdot_range_radps2: 3000.0  # Ṡ: smaller values amplify the noise of ṡ into torque (≤ 200 limit-cycles at 5 ms)
   sdot_filter_hz: 3.0    # low-pass on the difference of s
-  # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of DESIGN §3 exactly.
+  # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of docs/model.md exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
   payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
   payload_max_kg: 1.0            # heaviest tool assumed (2× the scenarios' 0.5 kg): bounds the estimate's

@@ -1,5 +1,5 @@
 # The fuzzy system of the paper's fuzzy sliding-mode controller: sets of its
-# Fig. 2, rules of its Table 2 (DESIGN §3). Inputs s and sdot and the output
+# Fig. 2, rules of its Table 2 (docs/fuzzy.md). Inputs s and sdot and the output
 # T_f are all normalised to [-1, 1] (dimensionless) and share these sets.
 # Loaded by fivebar_rt.control.fuzzy.FuzzySystem.from_yaml.
 

@@ -1,5 +1,5 @@
 # Five-bar robot of the seed paper (Table 1) and its motors.
-# Absolute link angles th2..th5 as in DESIGN.md §3; O2 = (0, 0), O5 = (l1, 0).
+# Absolute link angles th2..th5 as in docs/model.md (Kinematics); O2 = (0, 0), O5 = (l1, 0).
 robot:
   l1_m: 0.310            # base: distance between the two motor axes
   l2_m: 0.250            # proximal link driven by motor 2

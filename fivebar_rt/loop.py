@@ -1,6 +1,6 @@
 """The daemon: boot → configure → enable → approach → track → stop, at a fixed rate.
 
-One thread does everything in the cycle (DESIGN §4): sleep to the absolute
+One thread does everything in the cycle (docs/architecture.md §1): sleep to the absolute
 deadline, SYNC, read both TPDOs, estimate + reference + control, guard,
 write both RPDOs, hand one record to the logger. In `--sim` the simulated
 drives answer on this same thread (the master's service hook), so they never

@@ -1,6 +1,6 @@
 """Offline closed loop: the robot's dynamics as the plant, no bus, no clock.
 
-Timing matches the daemon (DESIGN §4): the torque computed from the samples
+Timing matches the daemon (docs/architecture.md §5): the torque computed from the samples
 of cycle k acts during cycle k+1, and the controller sees quantised encoder
 angles only.
 """

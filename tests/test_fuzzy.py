@@ -1,4 +1,4 @@
-"""The fuzzy engine of the FSMC (DESIGN §3): exact inference, its fast path, its config."""
+"""The fuzzy engine of the FSMC (docs/fuzzy.md): exact inference, its fast path, its config."""
 import copy
 import re
 
@@ -8,7 +8,7 @@ import pytest
 from fivebar_rt.config import ConfigError, load_yaml
 from fivebar_rt.control.fuzzy import PAPER_CONFIG, FuzzySystem, FuzzySurface, paper_fuzzy
 
-# DESIGN §3 / the paper's Table 2, typed in again here so the config is checked against it.
+# The paper's Table 2 (docs/fuzzy.md), typed in again here so the config is checked against it.
 LABELS = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
 PAPER_RULES = (  # rows ṡ, columns s
     ("PB", "PB", "PB", "ZE", "ZE", "ZE", "ZE"),

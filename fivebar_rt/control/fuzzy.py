@@ -1,4 +1,4 @@
-"""The fuzzy inference of the paper's fuzzy sliding-mode controller (DESIGN §3).
+"""The fuzzy inference of the paper's fuzzy sliding-mode controller (docs/fuzzy.md).
 
 `FuzzySystem` is the frozen description read from `config/fuzzy.yaml`: named
 triangular sets that partition [-1, 1] (each set falls to zero at its

@@ -16,7 +16,7 @@ For 29-bit identifiers the frame is 67 + 8n bits and the stuffable part
 One cycle = SYNC (0 bytes) + one RPDO and one TPDO per axis. With the
 shipped layout (RPDO 4 bytes, TPDO 8 bytes, two axes) at 1 Mbit/s:
 47 + 2·79 + 2·111 = 427 bits = 427 µs nominal, 55 + 2·95 + 2·135 = 515 µs
-worst case (DESIGN §2). Heartbeats (1 byte, 55 bits) are averaged in
+worst case (docs/canopen.md, Bus budget). Heartbeats (1 byte, 55 bits) are averaged in
 separately from their periods.
 
 Print it: `python -m fivebar_rt.fieldbus.budget [--profile P] [--rate HZ] [--bitrate B] [--axes N]`.

@@ -9,7 +9,7 @@ Two tables from the standard drive everything here:
 The host never waits on the bus: `next_controlword(target, state, last_cw)`
 is a pure function the master calls once per cycle with the state it last
 saw, so each `command()` call moves the drive one step towards the target
-(cf. DESIGN §8, what to avoid: setters that busy-wait on the bus).
+(docs/architecture.md §5, what to avoid: setters that busy-wait on the bus).
 """
 from __future__ import annotations
 

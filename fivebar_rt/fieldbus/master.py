@@ -57,7 +57,7 @@ class AxisFeedback:
 
     def __init__(self, node_id: int):
         self.node_id = node_id
-        self.angle_rad = 0.0            # absolute link angle (DESIGN §3), latest sample received
+        self.angle_rad = 0.0            # absolute link angle (docs/model.md), latest sample received
         self.velocity_rad_s = 0.0       # only if the TPDO carries velocity_actual
         self.torque_actual_nm = 0.0     # only if the TPDO carries torque_actual
         self.counts = 0                 # raw 0x6064

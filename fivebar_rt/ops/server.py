@@ -1,7 +1,7 @@
 """The operator's control socket, served without blocking from the loop's thread.
 
 Why not a server thread: a thread that holds the GIL delays the loop's wake
-by up to the switch interval (DESIGN §4, §7), and a status reply (a few
+by up to the switch interval (docs/architecture.md §5), and a status reply (a few
 percentiles, a JSON encoding) holds it for tens of µs at a time, at moments
 the loop does not choose. Served here, all of it runs on the loop's thread
 after the cycle's RPDOs are sent, so it can only use the cycle's slack, and

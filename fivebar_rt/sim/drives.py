@@ -20,7 +20,7 @@ plant (the linkage couples the axes). Each drive implements, on real frames:
   reaction (Fault reaction active -> Fault, torque off);
 - SYNC -> TPDO (operational, PDO valid and mapped, every n-th SYNC for
   transmission type n), RPDO -> applied at the next SYNC (synchronous
-  transmission types; one period of transport delay, DESIGN §4);
+  transmission types; one period of transport delay, docs/architecture.md §5);
 - the CiA 402 state machine (device side) driven by the controlword, EMCY on
   faults. Quick stop ramps torque to zero at once and ends in Switch on
   disabled after `quick_stop_cycles` SYNCs (quick stop option code 2).

@@ -5,7 +5,7 @@ inertias, a payload the model does not know) and adds torque saturation,
 viscous + Coulomb friction at the motors and an optional sinusoidal torque
 disturbance. It is integrated with fixed-step RK4, sub-stepped so no step
 exceeds `max_substep_s`. Torque timing is the caller's: `step` holds the
-given torques for one period; the one-period transport delay of DESIGN §4 is
+given torques for one period; the one-period transport delay of docs/architecture.md §5 is
 produced by whoever calls it (the offline loop, or the simulated drives that
 apply an RPDO at the next SYNC).
 """

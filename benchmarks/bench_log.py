@@ -1,4 +1,4 @@
-"""Benchmarks of the log path; docs/log-format.md quotes their output.
+"""Benchmarks of the log path; docs/log-benchmarks.md quotes their output.
 
     .venv/bin/python benchmarks/bench_log.py encoding              # cost per record and MB/h per encoding x compression
     .venv/bin/python benchmarks/bench_log.py rt --seconds 60       # 1 kHz in real time through LogWriter

@@ -2,7 +2,7 @@
 
     from fivebar_rt.log import CYCLE_FIELDS, Flag, LogWriter, LogReader, read_log, LogError
 
-See docs/log-format.md for the file format, the flag bits and the measurements.
+See docs/log-format.md for the file format and the flag bits, docs/log-benchmarks.md for the measurements.
 """
 from .reader import Event, Log, LogReader, SalvageReport, log_parts, read_log
 from .record import (

@@ -5,7 +5,7 @@ It is encoded as a ROS 2 message (schema encoding `ros2msg`, message encoding
 `cdr`) because the real-time thread can then produce the final bytes with ONE
 precompiled `struct.Struct.pack_into` (CDR = a 4-byte encapsulation header
 followed by naturally aligned little-endian fields), and Foxglove plots
-`ros2msg`/`cdr` with no plugin. See docs/log-format.md for the measurement
+`ros2msg`/`cdr` with no plugin. See docs/log-benchmarks.md for the measurement
 that chose it over jsonschema + json.
 
 Everything here is pure data and pure functions: no I/O.

@@ -25,6 +25,7 @@ import sys
 import threading
 from pathlib import Path
 
+from fivebar_rt import console
 from fivebar_rt.config import CONFIG_DIR, ConfigError, from_mapping, load_yaml
 from fivebar_rt.fieldbus import AxisConfig, FieldbusError, load_profile, open_bus, override_bus
 
@@ -84,11 +85,11 @@ def run(args: argparse.Namespace) -> int:
         sims = SimDriveSet(bus, profile, profile.eds_path, axes, plant)
         quiet = getattr(args, "quiet", False)
         if not quiet:
-            print(f"simdrive: nodes {', '.join(str(a.node_id) for a in axes)} on {bus_kwargs['interface']}:"
-                  f"{bus_kwargs['channel']} ({profile.name}); SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
-        sims.serve_forever(stop)
+            console.err(f"simdrive: nodes {', '.join(str(a.node_id) for a in axes)} on {bus_kwargs['interface']}:"
+                        f"{bus_kwargs['channel']} ({profile.name}); SIGINT/SIGTERM to stop")
+        sims.serve_forever(stop)       # a closed stderr (`simdrive 2>&1 | head`) must not stop the drives
         if not quiet:
-            print(f"simdrive: stopped after {sims.syncs} SYNCs", file=sys.stderr, flush=True)
+            console.err(f"simdrive: stopped after {sims.syncs} SYNCs")
     finally:
         bus.shutdown()
         for s, h in previous.items():

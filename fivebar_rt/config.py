@@ -15,6 +15,7 @@ replace the first). Messages quote values short and stay one bounded line.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import re
 import reprlib
@@ -25,8 +26,13 @@ from typing import Any, Mapping
 
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "config"
+# The shipped config/ and drivers/ travel in the package as fivebar_rt/data/{config,drivers}: symlinks to the
+# repository's top-level folders (the source of truth) in a checkout or an editable install, copies in a wheel.
+# Both keep fivebar.yaml's `../drivers/...` pointing at the shipped drive profile.
+DATA_DIR = Path(str(importlib.resources.files("fivebar_rt") / "data")).resolve()
+CONFIG_DIR = (DATA_DIR / "config").resolve()
+DRIVERS_DIR = (DATA_DIR / "drivers").resolve()
+REPO_ROOT = Path(__file__).resolve().parent.parent     # a checkout's top level (tests, benchmarks); not in a wheel
 
 MAX_FILE_BYTES = 1 << 20      # the shipped files are a few kB: a megabyte is not a config
 MAX_DEPTH = 32                # the deepest shipped file nests 4 levels

@@ -1,6 +1,6 @@
 """The daemon: boot → configure → enable → approach → track → stop, at a fixed rate.
 
-One thread does everything in the cycle (DESIGN §4): sleep to the absolute
+One thread does everything in the cycle (docs/architecture.md §1): sleep to the absolute
 deadline, SYNC, read both TPDOs, estimate + reference + control, guard,
 write both RPDOs, hand one record to the logger. In `--sim` the simulated
 drives answer on this same thread (the master's service hook), so they never
@@ -24,12 +24,11 @@ import math
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
-from . import __version__, notify
+from . import __version__, console, notify
 from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
@@ -41,7 +40,7 @@ from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flag
 from .model import FiveBar
 from .ops.protocol import encode_reply
 from .report import STATUS_WINDOW_CYCLES, summary_text
-from .rt import DeadlineClock, OwnSlowness, TimingStats, apply_realtime, gc_frozen
+from .rt import DeadlineClock, OwnSlowness, TimingStats, apply_realtime, cpu_latency_limit, gc_frozen
 from .safety import Fault, FaultClass, Guard
 from .sequence import PhaseSequencer
 from .trajectory import JointTrajectory, Path, TrajectoryError, approach_path, check_workspace, joint_trajectory
@@ -58,10 +57,6 @@ _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
 LOG_CHECK_S = 0.1                  # the logger's liveness is looked at this often (death noticed within 1 s)
-
-
-def _say(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -82,7 +77,7 @@ class Daemon:
         self.bus_text = bus_text or str(dict(config.bus))   # run() says "simulated drives" in --sim
         self.calibration_note = calibration_note
         self.started_ns = time.monotonic_ns()
-        self.out = out or _say
+        self.out = out or console.err
         self.period_s = 1.0 / config.loop.rate_hz
         self.duration_s = duration_s if duration_s is not None else config.trajectory.duration_s
         self.robot = FiveBar.from_config(config.robot)   # with the robot file's friction (fed forward by the laws)
@@ -139,7 +134,9 @@ class Daemon:
         self.hardware.enable()
         seq.enter(Phase.NONE, self.cycle)
         self._event("state", "enabling drives")
-        with gc_frozen():
+        with gc_frozen(), cpu_latency_limit(0) as latency_refused:    # no slow idle states while running
+            if latency_refused:
+                self.out(f"fivebar-rt: warning: {latency_refused}")
             self.clock.start()
             while True:
                 self._cycle()
@@ -403,7 +400,7 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
     """
     from .ops.calibration import CalibrationError, calibrated_axes, check_positions
 
-    say = out or _say
+    say = out or console.err
     check_daemon_config(config)    # check-config's rules, after any override: ConfigError (exit 2)
     try:
         check_path(config)         # before anything opens: exit 4 with the time and the point

@@ -14,7 +14,7 @@ frames (handed over by its SimDriveSet) the drive implements:
   the set's clock (`SimDriveSet.now_ns`: wall or simulated time);
 - SYNC -> TPDO (operational, PDO valid and mapped, every n-th SYNC for
   transmission type n), RPDO -> applied at the next SYNC (synchronous
-  transmission types; one period of transport delay, DESIGN §4);
+  transmission types; one period of transport delay, docs/architecture.md §5);
 - the CiA 402 state machine (device side, fivebar_rt.sim.states) driven by
   the controlword, EMCY on faults. Quick stop ramps torque to zero at once
   and ends in Switch on disabled after `quick_stop_cycles` SYNCs (quick stop

@@ -5,9 +5,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import console
 from .config import CONFIG_DIR, ConfigError
 
+# safety.FaultClass.USAGE; not imported here so that `status`, `stop` and `estop` start without the model
+# (tests/test_operator.py holds the two equal)
 EXIT_USAGE = 2
+EXIT_FAILED = 1       # the command ran and the answer is no: not reproduced, unreachable daemon, diverged
+EXIT_BROKEN_PIPE = 141      # 128 + SIGPIPE: what the shell shows for a tool whose reader went away
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -19,6 +24,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 class UserError(Exception):
     """A mistake in what the user asked for: one line, no traceback."""
+
+
+def _need_plot(args) -> None:
+    """--plot: matplotlib (the `plot` extra) is checked before any work, not after it."""
+    if getattr(args, "plot", None):
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise UserError("--plot needs matplotlib, which is not installed: pip install 'fivebar_rt[plot]'") from None
 
 
 def _progress(label: str):
@@ -39,19 +53,22 @@ def cmd_simulate(args) -> int:
     from .control.build import CONTROLLER_NAMES, load_controllers
     from .model import load_robot_config
     from .replay import metrics_table, plot_run, tracking_metrics
-    from .scenario import load_scenario, scenario_names
+    from .scenario import load_scenario, scenario_names, shipped_scenarios
     from .simulate import simulate
 
     if args.list:
-        print("\n".join(scenario_names()))
+        print("\n".join(scenario_names() + shipped_scenarios()))
         return 0
+    _need_plot(args)
     robot = load_robot_config(args.robot)
+    model = load_robot_config(args.model) if args.model else None
     controllers = load_controllers(args.controllers)
     scenario = load_scenario(args.scenario)
     names = CONTROLLER_NAMES if args.controller == "all" else (args.controller or controllers.default,)
     columns, runs = {}, {}
     for name in names:
-        run = simulate(robot, controllers, scenario, name, progress=_progress(f"{scenario.name} {name}"))
+        run = simulate(robot, controllers, scenario, name, progress=_progress(f"{scenario.name} {name}"),
+                       model_config=model)
         runs[name], columns[name] = run, tracking_metrics(run.data)
     print(f"scenario {scenario.name}: {scenario.description or scenario.path.kind}; "
           f"dt = {scenario.dt_s * 1e3:g} ms, {scenario.duration_s:g} s simulated")
@@ -61,7 +78,7 @@ def cmd_simulate(args) -> int:
         from .simulate import write_log
         for name, run in runs.items():
             target = Path(args.log) if len(runs) == 1 else Path(args.log).with_suffix(f".{name}.mcap")
-            write_log(run, robot, controllers, target)
+            write_log(run, model or robot, controllers, target, plant_robot=robot if model else None)
             print(f"log written to {target}")
     if args.plot:
         for name, run in runs.items():
@@ -81,15 +98,19 @@ def add_simulate(sub) -> None:
     p.add_argument("--log", metavar="MCAP", help="log every cycle to this MCAP file")
     p.add_argument("--robot", default=str(CONFIG_DIR / "robot.yaml"), help="robot YAML")
     p.add_argument("--controllers", default=str(CONFIG_DIR / "controllers.yaml"), help="controllers YAML")
+    p.add_argument("--model", metavar="ROBOT.yaml",
+                   help="the robot the controllers' model is, e.g. `identify --out`'s, with its friction "
+                        "(default: --robot, the plant's nominal robot)")
     p.set_defaults(func=cmd_simulate)
 
 
 # --- replay --------------------------------------------------------------------------------
 def cmd_replay(args) -> int:
-    """Exit 0; 1 when --rerun does not reproduce the logged torques; 2 for bad input."""
+    """Exit 0; 1 (EXIT_FAILED) when --rerun does not reproduce the logged torques; 2 for bad input."""
     from .replay import (SUMMARY_FIELDS, load_log, plot_run, rerun, rerun_text, run_config, summarize,
                          summary_text, tracking_data, tracking_mask, what_if_columns, what_if_table, write_csv)
 
+    _need_plot(args)
     sets = [_parse_set(text) for text in args.set or ()]
     names = list(dict.fromkeys(args.controller or ()))
     reading = _progress(f"reading {' '.join(map(str, args.files))}")   # the reader reports no progress:
@@ -98,6 +119,10 @@ def cmd_replay(args) -> int:
     log = load_log(args.files, fields=None if args.csv else SUMMARY_FIELDS)
     if reading is not None:
         reading(1.0)
+    if args.closed_loop:
+        return _replay_closed_loop(args, log, sets, names)
+    if args.model or args.plant:
+        raise UserError("--model and --plant go with --closed-loop")
     config = run_config(log) if (args.rerun or names or sets) else None
     if sets and not names:
         names = [config.controller]         # --set alone: the logged controller with other gains
@@ -121,7 +146,7 @@ def cmd_replay(args) -> int:
         result = rerun(log, config, progress=_progress(f"re-run {config.controller}"))
         result.label = f"{config.controller} (re-run)"
         print(rerun_text(log, result, config))
-        code = 0 if result.first_difference(log) is None else 1
+        code = 0 if result.first_difference(log) is None else EXIT_FAILED
         results.append(result)
     if plans:
         for name, overrides in plans:
@@ -176,39 +201,138 @@ def add_replay(sub) -> None:
     p.add_argument("--plot", metavar="PNG", help="the paper-style figure of the tracking phase")
     p.add_argument("--csv", metavar="CSV", help="every cycle field, header row, one row per cycle")
     p.add_argument("--events", type=int, default=20, metavar="N", help="events listed in the summary (default 20)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="simulate each --controller (default: the logged one) on the plant identified from this log "
+                        "(or --plant), from its initial state on its own reference; predicted beside logged tracking")
+    p.add_argument("--model", metavar="ROBOT.yaml", help="--closed-loop: the controllers' model (default: the logged robot)")
+    p.add_argument("--plant", metavar="ROBOT.yaml",
+                   help="--closed-loop: the plant (default: `identify` of this log)")
     p.set_defaults(func=cmd_replay)
+
+
+def _replay_closed_loop(args, log, sets, names) -> int:
+    """`replay --closed-loop`: predicted tracking of each controller beside the logged one."""
+    from .control.build import with_overrides
+    from .identify import identify_logs, report_text
+    from .model import load_robot_config
+    from .replay import closed_loop, logged_closed_loop_metrics, metrics_table, run_config
+
+    config = run_config(log)
+    names = names or [config.controller]
+    for target, key, _ in sets:
+        if target is not None and target not in names:
+            raise UserError(f"--set {target}.{key}: {target} is not a closed-loop controller here "
+                            f"(controllers: {', '.join(names)})")
+    plans = []
+    for name in names:
+        overrides = {key: value for target, key, value in sets if target in (None, name)}
+        with_overrides(config.controllers, name, overrides)    # an unknown key or bad value: exit 2 now
+        plans.append((name, overrides))
+    model = load_robot_config(args.model) if args.model else None
+    if args.plant:
+        plant = load_robot_config(args.plant)
+        print(f"plant: {args.plant}")
+    else:
+        result, plant = identify_logs([args.files[0]], prior=config.robot_config)
+        print("plant: identified from the log")
+        print(report_text(result, plant))
+    columns = {"logged": logged_closed_loop_metrics(log)}
+    for name, overrides in plans:
+        label = name + "".join(f" {k}={v}" for k, v in overrides.items())
+        r = closed_loop(log, config, plant, name, overrides, model, progress=_progress(f"closed loop {label}"))
+        columns[f"{label} (sim)"] = r.metrics
+        for note in r.notes:
+            print(f"  note: {note}")
+    print("closed-loop what-if: each controller simulated on the plant from the log's first state, on its "
+          "reference (tracking phase, converged window = its second half):")
+    print(metrics_table(columns))
+    return 0
+
+
+# --- identify ------------------------------------------------------------------------------
+def cmd_identify(args) -> int:
+    """Exit 0; 2 for bad input, including a log that does not excite the robot enough."""
+    from .identify import identify_logs, report_text, write_robot_yaml
+    from .model import load_robot_config
+
+    prior = load_robot_config(args.robot) if args.robot else None
+    baseline = load_robot_config(args.baseline) if args.baseline else None
+    result, config = identify_logs(args.files, prior=prior, baseline=baseline)   # IdentificationError: a LogError
+    print(report_text(result, config, baseline))
+    if args.out:
+        write_robot_yaml(config, args.out, result, args.files)
+        print(f"robot written to {args.out} (use it as --robot/--model, or as the daemon config's robot:)")
+    return 0
+
+
+def add_identify(sub) -> None:
+    p = sub.add_parser("identify", help="least-squares identification of the dynamics and friction from logged runs",
+                       description="Base parameters of the linkage, viscous and Coulomb friction per motor (and with "
+                                   "--baseline the tool payload) from logged motion; record it with "
+                                   "`run --scenario excite`. See docs/identification.md.")
+    p.add_argument("files", nargs="+", metavar="LOG.mcap", help="logged runs of the same robot (each file one run)")
+    p.add_argument("--out", metavar="FILE.yaml", help="write the identified robot here (robot, motors, friction)")
+    p.add_argument("--baseline", metavar="ROBOT.yaml",
+                   help="the robot identified without its tool: the payload is what the mass at P gained since")
+    p.add_argument("--robot", metavar="ROBOT.yaml",
+                   help="geometry, motors and the unidentifiable split (default: the robot the log's config names)")
+    p.set_defaults(func=cmd_identify)
 
 
 # --- check-config --------------------------------------------------------------------------
 def cmd_check_config(args) -> int:
+    """Every file checked, one line each; exit 2 if any is bad. A daemon file gets `run`'s own rules."""
     from .config import load_yaml
     from .control.build import load_controllers
+    from .daemon_config import check_path, load_daemon_config
     from .model import load_robot_config
     from .scenario import load_scenario
+    from .trajectory import TrajectoryError
 
-    from .daemon_config import load_daemon_config
+    def daemon(file):
+        config = load_daemon_config(file)       # runs check_daemon_config, as `run` does
+        try:
+            check_path(config)
+        except TrajectoryError as exc:          # `run` refuses it with exit 4 before the drives are touched
+            raise ConfigError(file, "trajectory.path", str(exc)) from None
 
+    # (keys any of which marks the kind, kind, loader): the first match decides, so that a file
+    # missing one of its keys is told which.
     loaders = (
-        ({"drive_profile", "bus", "axes"}, "daemon, with its robot, controllers and drive profile",
-         load_daemon_config),
+        ({"drive_profile", "bus", "axes", "loop", "trajectory", "safety"},
+         "daemon, with its robot, controllers and drive profile", daemon),
         ({"robot", "motors"}, "robot", load_robot_config),
-        ({"ctc", "smc", "fsmc"}, "controllers", load_controllers),
+        ({"ctc", "smc", "fsmc", "estimator"}, "controllers", load_controllers),
+        ({"paths", "figures", "modifiers", "offsets_m"}, "scenario matrix", _check_scenario_matrix),
         ({"name", "path"}, "scenario", load_scenario),
         ({"sets", "rules"}, "fuzzy system", _load_fuzzy),
     )
+    bad = 0
     for file in args.files:
-        data = load_yaml(file)
-        keys = set(data) if isinstance(data, dict) else set()
-        for required, kind, loader in loaders:
-            if required <= keys:
-                loader(file)
-                print(f"{file}: ok ({kind})")
-                break
-        else:
-            raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a daemon "
-                              "(drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, fsmc), "
-                              "scenario (name, path) or fuzzy (sets, rules) file")
-    return 0
+        try:
+            data = load_yaml(file)
+            keys = set(data) if isinstance(data, dict) else set()
+            for marks, kind, loader in loaders:
+                if marks & keys:
+                    loader(file)
+                    print(f"{file}: ok ({kind})")
+                    break
+            else:
+                raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a "
+                                  "daemon (drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, "
+                                  "fsmc), scenario (name, path), scenario matrix (paths, figures, modifiers) or "
+                                  "fuzzy (sets, rules) file")
+        except ConfigError as exc:
+            bad += 1
+            print(f"fivebar-rt: error: {exc}", file=sys.stderr)
+    return EXIT_USAGE if bad else 0
+
+
+def _check_scenario_matrix(path):
+    """Every scenario the matrix names builds (config/scenarios/paper.yaml)."""
+    from .scenario import named_scenario, scenario_names
+    for name in scenario_names(path):
+        named_scenario(name, path)
 
 
 def _load_fuzzy(path):
@@ -248,7 +372,7 @@ def cmd_run(args) -> int:
         plant = scenario.plant
     outcome, summary = run(config, sim=args.sim, plant=plant, duration_s=args.duration,
                            log_path=args.log or config.log.path, socket_path=args.socket or CONFIGURED)
-    print(summary)
+    console.out(summary)        # a closed stdout costs the summary line, never the run's exit code
     return outcome.exit_code
 
 
@@ -286,14 +410,24 @@ def _socket_path(args) -> str:
 
 
 def _operator(fn):
-    """Run a client command; a daemon that cannot be reached is one line and exit 1."""
+    """Run a client command; a daemon that cannot be reached is one line and exit 1.
+
+    A reader that went away (`status --json --follow | head -1`) ends the command quietly with exit 0:
+    what was asked has been done (a stop is sent before anything is printed)."""
     def command(args) -> int:
         from .ops.client import OperatorError
         try:
             return fn(args)
         except OperatorError as exc:
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-            return 1
+            return EXIT_FAILED
+        except BrokenPipeError:
+            import os
+            # Python flushes stdout again at exit: point it at /dev/null so that flush cannot complain.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+            return 0
     return command
 
 
@@ -377,24 +511,18 @@ def add_stop(sub) -> None:
 
 
 def cmd_calibrate(args) -> int:
-    import math
-
     from .daemon_config import load_daemon_config
     from .fieldbus import open_bus, override_bus
-    from .ops.calibration import CalibrationError, calibrate, write_calibration
-    from .ops.client import OperatorError, request, socket_candidates
+    from .ops.calibration import CalibrationError, calibrate_and_save, daemon_answering
+    from .safety import FaultClass
 
     config = load_daemon_config(args.config)
     if args.bus:
         config = config.replace(bus=override_bus(config.bus, args.bus))
-    if not args.sim:   # two masters on one bus: never
-        for path in socket_candidates(config.operator.socket, None):
-            try:
-                reply = request(path, "status", 0.5)
-            except OperatorError:
-                continue
-            raise UserError(f"a fivebar-rt daemon answers on {path} (pid {reply.get('pid')}, state "
-                            f"{reply.get('state')}): stop it first (`fivebar-rt stop`)")
+    if not args.sim:
+        problem = daemon_answering(config.operator.socket)
+        if problem:
+            raise UserError(problem)
     drives = None
     if args.sim:
         from .loop import simulated_drives
@@ -404,34 +532,15 @@ def cmd_calibrate(args) -> int:
         bus = open_bus(config.bus, config.source, "bus")
         source = str(dict(config.bus))
     try:
-        calibration = calibrate(config, bus, source=source, simulated=args.sim)
+        calibrate_and_save(config, bus, source=source, simulated=args.sim, output=args.output)
     except CalibrationError as exc:
         print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 5
+        return int(FaultClass.CALIBRATION)
     finally:
         if drives is not None:
             drives.close()
             drives.bus.shutdown()
         bus.shutdown()
-    ref2, ref5 = calibration.reference_posture_deg
-    print(f"reference posture th2 = {ref2:g}°, th5 = {ref5:g}° ({source})")
-    for name, a in (("motor 2", calibration.motor2), ("motor 5", calibration.motor5)):
-        print(f"  {name}: node {a.node_id}, {a.counts} counts -> zero_offset_rad {a.zero_offset_rad:.9f} "
-              f"({math.degrees(a.zero_offset_rad):.4f}°)")
-    output = args.output or (None if args.sim else config.operator.calibration_file)
-    if output is None:
-        print("not written: with --sim only to a file named by --output (a simulated calibration must not "
-              "replace the robot's)")
-        return 0
-    try:
-        write_calibration(output, calibration)
-    except CalibrationError as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 5
-    print(f"calibration written to {output} ({calibration.timestamp})")
-    if config.profile.position.absolute:
-        print(f"note: {config.profile.name} marks its encoders absolute: `run` uses the config's zero_offset_rad; "
-              "copy the offsets above there")
     return 0
 
 
@@ -474,11 +583,37 @@ def add_bus_budget(sub) -> None:
     p.set_defaults(func=cmd_bus_budget)
 
 
+# --- config export ---------------------------------------------------------------------
+def cmd_config_export(args) -> int:
+    from .config_export import ExportError, export_config
+
+    try:
+        written = export_config(args.config, args.dir, force=args.force)
+    except ExportError as exc:
+        raise UserError(f"config export: {exc}") from None
+    for path in written:
+        print(f"wrote {path}")
+    print(f"check it: fivebar-rt check-config {written[0]}; use it: fivebar-rt run --config {written[0]}")
+    return 0
+
+
+def add_config(sub) -> None:
+    p = sub.add_parser("config", help="start a site config: `config export DIR`")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    e = actions.add_parser("export", help="write a self-contained copy of a daemon config (the shipped one by "
+                                          "default) and the files it refers to into DIR")
+    e.add_argument("dir", metavar="DIR", help="target directory (created if missing)")
+    e.add_argument("--config", default=str(CONFIG_DIR / "fivebar.yaml"), help="daemon YAML to copy (default: %(default)s)")
+    e.add_argument("--force", action="store_true", help="overwrite files that exist in DIR")
+    e.set_defaults(func=cmd_config_export)
+
+
 # --- entry point ---------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="fivebar-rt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay):
+    for add in (add_simulate, add_run, add_calibrate, add_status, add_stop, add_simdrive, add_bus_budget, add_check_config, add_replay,
+                add_identify, add_config):
         add(sub)
     return parser
 
@@ -486,6 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from .fieldbus import FieldbusError
     from .log import LogError
+    from .safety import FaultClass
     from .simulate import SimulationDiverged
     from .trajectory import TrajectoryError
 
@@ -493,16 +629,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (ConfigError, UserError, TrajectoryError, LogError) as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
+        console.err(f"fivebar-rt: error: {exc}")
         return EXIT_USAGE
     except FieldbusError as exc:
-        print(f"fivebar-rt: error: {exc}", file=sys.stderr)
-        return 3
+        console.err(f"fivebar-rt: error: {exc}")
+        return int(FaultClass.SETUP)
     except SimulationDiverged as exc:
-        print(f"fivebar-rt: {exc}", file=sys.stderr)
-        return 1
+        console.err(f"fivebar-rt: {exc}")
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:     # `fivebar-rt simulate --list | head`: the reader has gone, end quietly
+        console.silence(sys.stdout)
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -33,7 +32,7 @@ CONVERGED_TOL_M = 1e-3   # "within 1 mm and stays"
 class TrackingMetrics:
     converged_rms_mm: float     # RMS task-space error over the converged window
     converged_max_mm: float
-    time_to_1mm_s: float        # first time after which the error stays ≤ 1 mm (inf: never)
+    time_to_1mm_s: float        # s from the first sample until the error stays ≤ 1 mm (inf: never)
     peak_torque_nm: float
     chattering_nm_per_s: float  # torque total variation per second over the converged window
     saturated_pct: float        # % of cycles with either torque at its limit
@@ -60,7 +59,7 @@ def tracking_metrics(data, converged_from_s: float | None = None) -> TrackingMet
     window = t >= converged_from_s
     outside = np.nonzero(err > CONVERGED_TOL_M)[0]
     if outside.size == 0:
-        settle = float(t[0])
+        settle = 0.0                 # a duration from the run's first sample, as below
     elif outside[-1] == len(t) - 1:
         settle = float("inf")
     else:
@@ -98,12 +97,16 @@ def plot_run(data, path, title: str = "") -> None:
 
     t = np.asarray(data["t"])
     fig, (ax_xy, ax_err, ax_tau) = plt.subplots(1, 3, figsize=(15, 4.5))
-    ax_xy.plot(np.asarray(data["x_ref"]) * 1e3, np.asarray(data["y_ref"]) * 1e3, "k--", lw=1, label="desired")
-    ax_xy.plot(np.asarray(data["x"]) * 1e3, np.asarray(data["y"]) * 1e3, "C0", lw=1.2, label="actual")
+    # "desired" on top of "actual" (which covers it once tracking converges), dashed so both show
+    ax_xy.plot(np.asarray(data["x"]) * 1e3, np.asarray(data["y"]) * 1e3, "C0", lw=1.6, label="actual", zorder=2)
+    ax_xy.plot(np.asarray(data["x_ref"]) * 1e3, np.asarray(data["y_ref"]) * 1e3, "k--", lw=1, label="desired",
+               zorder=3)
     ax_xy.set(xlabel="x (mm)", ylabel="y (mm)", aspect="equal", title="path")
     ax_xy.legend(loc="best")
-    ax_err.semilogy(t, np.maximum(task_error_m(data) * 1e3, 1e-4), "C3", lw=1)
-    ax_err.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    ax_err.semilogy(t, np.maximum(task_error_m(data) * 1e3, 1e-4), "C3", lw=1, label="error")
+    ax_err.axhline(CONVERGED_TOL_M * 1e3, color="0.5", lw=0.8, ls=":",
+                   label=f"{CONVERGED_TOL_M * 1e3:g} mm (the \"time to within 1 mm\" threshold)")
+    ax_err.legend(loc="best")
     ax_err.set(xlabel="t (s)", ylabel="task-space error (mm)", title="error")
     ax_tau.plot(t, data["tau2"], lw=0.8, label="T2")
     ax_tau.plot(t, data["tau5"], lw=0.8, label="T5")
@@ -147,8 +150,12 @@ def load_log(paths: Sequence[str | os.PathLike], fields: Sequence[str] | None = 
             raise LogError(f"{p}: is a directory, not an MCAP log")
     if len(paths) == 1:
         parts = log_parts(paths[0])
-        return read_log(parts if len(parts) > 1 else paths[0], fields=fields)
-    return read_log(paths, fields=fields)
+        log = read_log(parts if len(parts) > 1 else paths[0], fields=fields)
+    else:
+        log = read_log(paths, fields=fields)
+    if len(log) == 0:   # a file cut before its first chunk, like one cut inside its header: nothing to replay
+        raise LogError(f"{log.salvage.path}: no cycle data recoverable: {log.salvage.text}")
+    return log
 
 
 def _period_s(log: Log) -> float | None:
@@ -235,6 +242,7 @@ class LogSummary:
     saturated_all_pct: float              # every cycle
     metrics: TrackingMetrics | None = None    # `simulate`'s table over the tracking phase
     notes: list[str] = field(default_factory=list)
+    ending: str = ""                      # how the run ended (run_ending)
 
     @property
     def faults(self) -> list:
@@ -243,6 +251,31 @@ class LogSummary:
     @property
     def state_changes(self) -> list:
         return [e for e in self.events if e.kind == "state"]
+
+
+def run_ending(log: Log) -> str:
+    """How the run ended: clean stop, fault with its reason, killed, or not finalised — from the
+    file's end record (written by the logger) and the daemon's fault and stop events."""
+    rep = log.salvage
+    if not rep.finalised:
+        return ("not finalised: the file was never closed (logger killed, machine down or disk full); "
+                f"{rep.cycles} cycles recovered")
+    reason = rep.end_reason
+    if reason == "producer died":
+        return ("killed: the daemon died mid-run without closing the log (fivebar_rt.end reason: producer died); "
+                "its logger finalised the file")
+    if reason == "SIGTERM":
+        return "cut short: the logger was sent SIGTERM before the daemon closed the log"
+    if reason == "rotated":
+        return "this part ends at a rotation: the run goes on in the next part (give all parts)"
+    if reason not in (None, "closed"):
+        return f"cut short: the logger ended the file itself ({reason})"
+    faults = [e for e in log.events if e.kind == "fault"]
+    if faults:
+        e = faults[0]
+        return f"fault: {e.text}" + (f" (exit code {e.code})" if e.code else "")
+    stops = [e.text[len("stopping: "):] for e in log.events if e.kind == "state" and e.text.startswith("stopping: ")]
+    return f"clean stop: {stops[-1]}" if stops else "clean stop: the writer closed the log"
 
 
 def summarize(log: Log) -> LogSummary:
@@ -284,12 +317,14 @@ def summarize(log: Log) -> LogSummary:
         except (ValueError, IndexError) as exc:   # a window with too few cycles
             notes.append(f"converged-window metrics not computed ({exc})")
     meta = dict(log.metadata.get("fivebar_rt", {}))
+    finite = np.nonzero(np.isfinite(t))[0]   # the daemon's enable cycles have no path time (NaN)
+    t_first, t_last = (float(t[finite[0]]), float(t[finite[-1]])) if len(finite) else (None, None)
     return LogSummary(
         salvage=str(log.salvage), paths=list(log.paths), meta=meta, period_s=period, cycles=n,
         first_cycle=int(cycle[0]) if n else None, last_cycle=int(cycle[-1]) if n else None,
         gaps=int(np.count_nonzero(bad)), missing_cycles=int(np.sum(step[bad & (step > 1)] - 1)),
-        t_first=float(t[0]) if n else None, t_last=float(t[-1]) if n else None,
-        duration_s=n * period if period is not None else (float(t[-1] - t[0]) if n else None),
+        t_first=t_first, t_last=t_last,
+        duration_s=n * period if period is not None else (t_last - t_first if t_first is not None else None),
         phases={p.name.lower(): int(np.count_nonzero(phase == int(p))) for p in Phase},
         overruns_late_wake=bit(Flag.OVERRUN_LATE_WAKE), overruns_slow_cycle=bit(Flag.OVERRUN_SLOW_CYCLE),
         late_by_a_period=late, tpdo_missing=(bit(Flag.TPDO_MISSING_2), bit(Flag.TPDO_MISSING_5)),
@@ -305,7 +340,7 @@ def summarize(log: Log) -> LogSummary:
         variation_nm_per_s=(_variation_per_s(tau2[track], tt), _variation_per_s(tau5[track], tt)),
         saturated_pct=float(100.0 * np.mean(sat_any[track])) if len(tt) else math.nan,
         saturated_all_pct=float(100.0 * np.mean(sat_any)) if n else math.nan,
-        metrics=metrics, notes=notes,
+        metrics=metrics, notes=notes, ending=run_ending(log),
     )
 
 
@@ -319,12 +354,14 @@ def summary_text(s: LogSummary, max_events: int = 20) -> str:
     who = ", ".join(f"{k} {m[k]}" for k in ("controller", "scenario", "version", "host", "start_time") if k in m)
     rate = f"{1.0 / s.period_s:g} Hz" if s.period_s else "rate unknown"
     lines.append(f"run: {who or 'no metadata'}; {rate}")
+    if s.ending:
+        lines.append(f"ended: {s.ending}")
     if s.cycles == 0:
         lines.append("cycles: 0 (nothing to summarise)")
         return "\n".join(lines)
     phases = ", ".join(f"{k} {v}" for k, v in s.phases.items() if v)
     lines.append(f"duration: {_f(s.duration_s, '{:.3f}')} s, {s.cycles} cycles ({s.first_cycle} .. {s.last_cycle}), "
-                 f"t = {s.t_first:.3f} .. {s.t_last:.3f} s; phases: {phases}")
+                 f"t = {_f(s.t_first, '{:.3f}')} .. {_f(s.t_last, '{:.3f}')} s; phases: {phases}")
     lines.append(f"gaps in cycle: {s.gaps} ({s.missing_cycles} cycles missing)")
     lines.append(f"overruns (flags): {s.overruns_late_wake} late wake, {s.overruns_slow_cycle} slow cycle; "
                  f"woke ≥ 1 period late (wake_late_us): {s.late_by_a_period}; TPDO missing: "
@@ -472,9 +509,9 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     """
     from .control.build import build_controller, with_overrides
     from .cycle import ControlStep
-    from .loop import approach_path
     from .model import FiveBar, KinematicsError
-    from .trajectory import JointTrajectory, Path as TaskPath, joint_trajectory, point_to_point
+    from .sequence import PhaseSequencer
+    from .trajectory import JointTrajectory, Path as TaskPath, approach_path, joint_trajectory, point_to_point
 
     name = controller or config.controller
     overrides = dict(overrides or {})
@@ -493,7 +530,7 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     if n < n_all:
         notes.append(f"re-run stops at the first gap in cycle (after cycle {cycle[n - 1]}): "
                      f"{n_all - n} later cycles not re-run")
-    robot = FiveBar(config.robot_config.robot)
+    robot = FiveBar.from_config(config.robot_config)   # with the model's friction, as the logged controller had it
     motors, period = config.robot_config.motors, config.period_s
     if name == "fsmc" and config.fuzzy is not None:   # the logged sets and rules, not this checkout's file
         from .control.smc import FuzzySlidingMode
@@ -513,26 +550,34 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     logged2, logged5 = log["tau2"][:n].tolist(), log["tau5"][:n].tolist()
     is_moving = moving.tolist()
 
-    switch = 0               # cycle index at which the tracked path starts (t = 0)
+    # The daemon's own phase sequence over the logged cycles: the switch to the path, and each cycle's t.
+    seq = PhaseSequencer(period)
+    start = 0                # index of the first approach cycle (the enable cycles before it: nothing computed)
     if config.kind == "daemon":
-        if phase[0] != int(Phase.APPROACH):
-            raise LogError(f"{log.paths[0]}: the first cycle is in phase {Phase(int(phase[0])).name}, "
-                           "not APPROACH: not a daemon run from its first cycle")
-        approach = approach_path(robot, path, SimpleNamespace(trajectory=SimpleNamespace(
-            approach_speed_mps=config.approach_speed_mps)), th2[0], th5[0])
-        logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
+        first_move = np.nonzero(phase != int(Phase.NONE))[0]
+        start = int(first_move[0]) if len(first_move) else n
+        if start == n or phase[start] != int(Phase.APPROACH):
+            what = "no cycle after enabling" if start == n else f"phase {Phase(int(phase[start])).name}"
+            raise LogError(f"{log.paths[0]}: the first cycle after enabling is {what}, not APPROACH: "
+                           "not a daemon run from its first cycle")
+        # The daemon plans the approach from the angles of the last enable cycle (logs written before
+        # the enable phase was logged start at the approach: its own angles, checked below).
+        before = start - 1 if start else 0
+        approach = approach_path(robot, path, config.approach_speed_mps, th2[before], th5[before])
+        logged_start = (float(log["x_ref"][start]), float(log["y_ref"][start]))
         if tuple(approach.config.start_m) != logged_start and all(map(math.isfinite, logged_start)):
-            # The daemon plans the approach from the angles of the enable cycle before cycle 0
-            # (not logged); the first approach reference is exactly that start point.
+            # the first approach reference is exactly the start point the daemon planned from
             approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
-            notes.append("approach start taken from the logged reference of cycle 0 (the motors moved between "
-                         "the enable cycle the daemon planned from and cycle 0)")
-        switch = math.ceil(approach.duration_s / period)
+            notes.append(f"approach start taken from the logged reference of cycle {int(cycle[start])} (the "
+                         "motors moved between the enable cycle the daemon planned from and the approach)")
+        seq.begin_approach(start, approach.duration_s)
         step.reset(JointTrajectory(robot, approach))
         logged_track = np.nonzero(phase == int(Phase.TRACK))[0]
-        if len(logged_track) and int(logged_track[0]) != switch:
-            notes.append(f"the log switches to tracking at cycle {int(logged_track[0])}, the re-run at {switch}: "
-                         "different approach (config or version)")
+        if len(logged_track) and int(logged_track[0]) != seq.track_start_cycle:
+            notes.append(f"the log switches to tracking at cycle {int(logged_track[0])}, the re-run at "
+                         f"{seq.track_start_cycle}: different approach (config or version)")
+    else:
+        seq.begin_tracking(0)
 
     out2, out5 = [math.nan] * n, [math.nan] * n
     sat = [0] * n
@@ -541,14 +586,14 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     started = time.perf_counter()
     k = 0
     try:
-        for k in range(n):
-            if k == switch and switch:
-                step.trajectory = track_path          # filters keep their state (as the daemon)
+        for k in range(start, n):
             if is_moving[k]:
-                t = (k - switch) * period if k >= switch else k * period
-                out = compute(t, th2[k], th5[k])
+                out = compute(seq.t(k), th2[k], th5[k])
                 out2[k], out5[k], sat[k] = out.tau2, out.tau5, step.saturated
                 applied(logged2[k], logged5[k])
+            if seq.approach_over(k + 1):              # decided after the cycle, for the next (as the daemon)
+                seq.begin_tracking(k + 1)
+                step.trajectory = track_path          # filters keep their state (as the daemon)
             if progress is not None and k % report_every == 0:
                 progress(k / n)
     except (KinematicsError, ValueError, ZeroDivisionError) as exc:
@@ -655,3 +700,137 @@ def write_csv(log: Log, path, progress: Callable[[float], None] | None = None, b
             if progress is not None:
                 progress(min(1.0, (start + block) / n))
     return n
+
+
+# ================================================================== closed-loop what-if
+@dataclass
+class ClosedLoopResult:
+    """One controller simulated on a plant from the log's initial state, on the log's reference."""
+    label: str
+    controller: str
+    data: dict            # the columns `tracking_metrics` reads, every cycle of the simulated run
+    metrics: TrackingMetrics
+    wall_s: float
+    notes: list[str] = field(default_factory=list)
+
+
+def closed_loop_plant(plant_config, period_s: float, th2: float, th5: float, w2: float, w5: float):
+    """A `Plant` that is the robot of `plant_config` (a RobotConfig: identified or given) with its
+    friction. The plant models one friction for both motors: the mean of the two axes."""
+    from .model import FiveBar
+    from .sim.plant import Plant, PlantConfig
+    f = plant_config.friction
+    sim = PlantConfig(viscous_nms=0.5 * sum(f.viscous_nms), coulomb_nm=0.5 * sum(f.coulomb_nm),
+                      coulomb_smoothing_radps=f.coulomb_smoothing_radps)
+    motors = plant_config.motors
+    plant = Plant(FiveBar(plant_config.robot), sim, period_s, motors.peak_torque_nm, motors.encoder_counts_per_rev,
+                  th2, th5, w2, w5)
+    notes = []
+    for name in ("viscous_nms", "coulomb_nm"):
+        a, b = getattr(f, name)
+        if abs(a - b) > max(0.1 * max(abs(a), abs(b)), 1e-3):   # 1e-3: below what a fit resolves
+            notes.append(f"the plant's {name} differs by axis ({a:.4g}, {b:.4g}); simulated with their mean")
+    return plant, notes
+
+
+def _initial_speeds(log: Log, period: float) -> tuple[float, float]:
+    """Motor speeds at cycle 0 from the first logged angles (a quadratic over 20 ms)."""
+    n = min(len(log), max(3, int(round(0.02 / period))))
+    t = np.arange(n) * period
+    return tuple(float(np.polyfit(t, np.asarray(log[f][:n], dtype=float), 2)[1]) for f in ("th2", "th5"))
+
+
+def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | None = None,
+                overrides: dict | None = None, model_config=None,
+                progress: Callable[[float], None] | None = None) -> ClosedLoopResult:
+    """`controller` (default: the logged one, with gain `overrides`) simulated in closed loop on
+    `plant_config` (a RobotConfig with friction: e.g. `identify` of this log), from the log's first
+    angles, on the log's own reference: a simulate log's path from t = 0, a daemon log's approach
+    from its first cycle then its path. The controller's model is `model_config` (default: the
+    logged robot). Timing as the daemon: the torque of cycle k acts during cycle k+1."""
+    from .control.build import build_controller, with_overrides
+    from .cycle import ControlStep
+    from .loop import approach_path
+    from .model import FiveBar, KinematicsError
+    from .trajectory import JointTrajectory, Path as TaskPath, joint_trajectory, point_to_point
+
+    name = controller or config.controller
+    overrides = dict(overrides or {})
+    controllers = with_overrides(config.controllers, name, overrides) if overrides else config.controllers
+    label = name + "".join(f" {k}={v}" for k, v in overrides.items())
+    n = len(log)
+    if n < 2:
+        raise LogError(f"{log.paths[0]}: fewer than 2 cycles: nothing to simulate")
+    period = config.period_s
+    model = FiveBar.from_config(model_config if model_config is not None else config.robot_config)
+    motors = config.robot_config.motors
+    if name == "fsmc" and config.fuzzy is not None:
+        from .control.smc import FuzzySlidingMode
+        law = FuzzySlidingMode(model, controllers.fsmc, period, fuzzy=config.fuzzy)
+    else:
+        law = build_controller(name, model, controllers, period)
+    path = TaskPath(config.path_config)
+    track = joint_trajectory(model, path, period)
+    step = ControlStep(model, law, track, period, controllers.estimator.velocity_bandwidth_hz, motors.torque_limit_nm)
+    th2_0, th5_0 = float(log["th2"][0]), float(log["th5"][0])
+    w2_0, w5_0 = _initial_speeds(log, period)
+    plant, notes = closed_loop_plant(plant_config, period, th2_0, th5_0, w2_0, w5_0)
+    phase = phase_of(log["flags"]).astype(np.int64)
+    moving = (phase == int(Phase.APPROACH)) | (phase == int(Phase.TRACK))
+    cycles = int(np.flatnonzero(moving)[-1]) + 1 if np.any(moving) else n
+    switch = 0
+    if config.kind == "daemon":
+        logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
+        if all(map(math.isfinite, logged_start)):
+            approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
+        else:
+            approach = approach_path(model, path, SimpleNamespace(trajectory=SimpleNamespace(
+                approach_speed_mps=config.approach_speed_mps)), th2_0, th5_0)
+        switch = math.ceil(approach.duration_s / period)
+        step.reset(JointTrajectory(model, approach))
+    rows = []
+    th2, th5 = plant.encoder_angles()
+    applied2 = applied5 = 0.0
+    compute, advance, state, ref = step.compute, plant.step_and_read, step.state, step.ref
+    started = time.perf_counter()
+    k = 0
+    report_every = max(1, cycles // 100)
+    try:
+        for k in range(cycles):
+            if k == switch and switch:
+                step.trajectory = track
+            t = (k - switch) * period
+            out = compute(t if k >= switch else k * period, th2, th5)
+            rows.append((k * period, step.x, step.y, ref.x, ref.y, out.tau2, out.tau5, step.saturated,
+                         float(k >= switch)))
+            th2, th5 = advance(applied2, applied5)
+            applied2, applied5 = out.tau2, out.tau5
+            if progress is not None and k % report_every == 0:
+                progress(k / cycles)
+    except KinematicsError as exc:
+        raise LogError(f"{log.paths[0]}: the closed-loop {label} left the workspace at cycle {k}: {exc}") from None
+    wall = time.perf_counter() - started
+    if progress is not None:
+        progress(1.0)
+    cols = np.array(rows, dtype=float).T
+    data = dict(zip(("t", "x", "y", "x_ref", "y_ref", "tau2", "tau5", "saturated", "tracking"), cols))
+    data["saturated"] = data["saturated"].astype(np.int64)
+    return ClosedLoopResult(label, name, data, _closed_loop_metrics(data, data["tracking"] > 0), wall, notes)
+
+
+def _closed_loop_metrics(data, tracking) -> TrackingMetrics:
+    """`tracking_metrics` over the tracking cycles (converged window: their second half), times from
+    the start of tracking (as the logged side's)."""
+    part = {k: np.asarray(v)[tracking] for k, v in data.items()}
+    part["t"] = part["t"] - part["t"][0]
+    return tracking_metrics(part)
+
+
+def logged_closed_loop_metrics(log: Log) -> TrackingMetrics:
+    """The logged run's metrics on the same window a closed-loop what-if reports (tracking, second half)."""
+    mask = tracking_mask(log)
+    if not np.any(mask):
+        raise LogError(f"{log.paths[0]}: no tracking phase to compare a closed-loop what-if with")
+    data = tracking_data(log, _selector(mask))
+    data["t"] = data["t"] - data["t"][0]
+    return tracking_metrics(data)

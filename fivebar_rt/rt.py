@@ -14,10 +14,11 @@ import dataclasses
 import errno
 import gc
 import os
+import resource
 import struct
 import time
 from array import array
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -61,7 +62,10 @@ def apply_realtime(priority: int | None, cpus: tuple[int, ...] | None,
     """Make the calling thread real-time as far as it is permitted.
 
     - `cpus`: pin the calling thread to these CPUs (None: leave as is).
-    - `priority`: SCHED_FIFO at this priority, 1..99 (None: leave as is).
+    - `priority`: SCHED_FIFO at this priority (None: leave as is), clamped
+      to SCHED_FIFO's range (1..99) and to RLIMIT_RTPRIO when that is set
+      (> 0): with CAP_SYS_NICE the kernel would not hold us to the limit, so
+      the code does (a warning says so).
     - `lock_memory`: mlockall(MCL_CURRENT | MCL_FUTURE), so no page fault
       stalls a cycle (needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK).
     - Always: timer slack 1 ns (the default 50 µs slack is added to every
@@ -85,12 +89,25 @@ def apply_realtime(priority: int | None, cpus: tuple[int, ...] | None,
     if failure:
         warnings.append(f"timer slack not reduced to 1 ns: {failure}")
     if priority is not None:
+        priority = _clamped_priority(priority, warnings)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         except OSError as exc:
             warnings.append(f"SCHED_FIFO priority {priority} not applied: {_reason(exc)} "
                             "(needs CAP_SYS_NICE or LimitRTPRIO)")
     return warnings
+
+
+def _clamped_priority(priority: int, warnings: list[str]) -> int:
+    low, high = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    limit, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    bound, why = high, f"SCHED_FIFO's range {low}..{high}"
+    if limit != resource.RLIM_INFINITY and 0 < limit < high:
+        bound, why = limit, f"RLIMIT_RTPRIO {limit} (LimitRTPRIO=)"
+    clamped = min(max(priority, low), bound)
+    if clamped != priority:
+        warnings.append(f"SCHED_FIFO priority {priority} clamped to {clamped}: {why}")
+    return clamped
 
 
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
@@ -392,6 +409,60 @@ class TimingStats:
         for metric in METRICS:
             result[metric] = percentiles(self.window(metric))
         return result
+
+
+class OwnSlowness:
+    """Which slow cycles are the loop's own doing: the count behind the overrun-streak fault.
+
+    A slow cycle (`TimingStats.record`) is the code's when the loop thread
+    used more than half a period of CPU in it. Thread CPU time already leaves
+    out the time the guest kernel ran other tasks (run-queue delay), but on a
+    VM it includes the hypervisor's steal and a vCPU slowed by its host, and
+    the kernel shows steal only in 10 ms ticks (/proc/stat), too coarse for
+    a 1 ms cycle: over a run with hundreds of slow cycles it moved a few
+    ticks, and reading /proc costs tens of µs (`benchmarks/bench_rt_attribution.py`).
+    So the judgement is over a window instead: slow cycles of our own making
+    are a fault only while they are at least half of the last `window`
+    cycles (default 1000: a second at 1 kHz). A host pause is a burst of such
+    cycles among many fine ones (on this 2-core VM under a load of 10 from
+    other processes, at most 41 of any 100 and 91 of any 1000 cycles: caches
+    and cores shared with the others inflate our own CPU time too); code
+    that is too slow makes nearly every cycle slow and fills the window
+    within `window / 2` cycles.
+
+    `elsewhere_ns`, when set, returns the cumulative ns this thread spent on
+    work that is not the loop's (the in-process simulated drives, which on a
+    robot are hardware): that share of a cycle is not held against the loop.
+
+    `update()` (once per cycle, a few integer operations, no allocation)
+    returns the current streak of consecutive own slow cycles while the
+    window is that full, else 0.
+    """
+
+    def __init__(self, period_ns: int, window: int = 1000, elsewhere_ns: Callable[[], int] | None = None):
+        if window <= 0:
+            raise ValueError(f"window must be positive, got {window}")
+        self.cpu_limit_ns = period_ns // 2
+        self.window = window
+        self.elsewhere_ns = elsewhere_ns
+        self._elsewhere_last = 0
+        self.in_window = 0           # own slow cycles among the last `window`
+        self.streak = 0              # consecutive own slow cycles
+        self._ring = bytearray(window)
+        self._i = 0
+
+    def update(self, slow: bool, cpu_ns: int) -> int:
+        if self.elsewhere_ns is not None:
+            elsewhere = self.elsewhere_ns()
+            cpu_ns -= elsewhere - self._elsewhere_last
+            self._elsewhere_last = elsewhere
+        own = 1 if slow and cpu_ns > self.cpu_limit_ns else 0
+        i = self._i
+        self.in_window += own - self._ring[i]
+        self._ring[i] = own
+        self._i = i + 1 if i + 1 < self.window else 0
+        self.streak = self.streak + 1 if own else 0
+        return self.streak if 2 * self.in_window >= self.window else 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """Scenarios: a path, a start condition, a control period, a plant.
 
 Named scenarios compose from config/scenarios/paper.yaml:
-fig{4,5,6}-{circle,line,lemniscate}[-2x][-dt2|-dt5][-mismatch][-payload].
+fig{4,5,6}-{circle,line,lemniscate}[-2x][-dt2|-dt5][-mismatch][-payload]; the other files
+of config/scenarios/ are scenarios by their own name (`excite`, for identification).
 A scenario can also be a YAML file holding one `ScenarioConfig` mapping.
 """
 from __future__ import annotations
@@ -11,7 +12,7 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from .config import CONFIG_DIR, ConfigError, checked, from_mapping, load_yaml, positive
+from .config import CONFIG_DIR, ConfigError, Range, checked, from_mapping, load_yaml
 from .sim.plant import PlantConfig
 from .trajectory import PathConfig
 
@@ -31,9 +32,10 @@ class ScenarioConfig:
     description: str = ""
     path: PathConfig
     start: StartConfig = StartConfig()
-    dt_s: float = checked(0.001, positive, "a positive control period (s)")
-    duration_s: float = checked(4.0, positive, "a positive duration (s)")
-    singularity_margin: float = checked(0.3, positive, "a positive |sin| margin")
+    # the simulation holds every cycle in memory: (duration_s / dt_s) rows, 6 M at most
+    dt_s: float = checked(0.001, Range(1e-4, 0.01, "s"), "a control period")
+    duration_s: float = checked(4.0, Range(0.0, 600.0, "s", low_open=True), "a positive duration")
+    singularity_margin: float = checked(0.3, Range(0.0, 1.0, "|sin|", low_open=True), "a positive margin")
     plant: PlantConfig = PlantConfig()
 
 
@@ -112,10 +114,18 @@ def named_scenario(name: str, path=PAPER_FILE) -> ScenarioConfig:
     )
 
 
+def shipped_scenarios() -> list[str]:
+    """Scenarios shipped as their own file in config/scenarios/ (`excite`), besides paper.yaml's matrix."""
+    return sorted(p.stem for p in PAPER_FILE.parent.glob("*.yaml") if p != PAPER_FILE)
+
+
 def load_scenario(name_or_file: str) -> ScenarioConfig:
     """A named scenario, or a YAML file (anything ending in .yaml/.yml or containing a '/')."""
     if name_or_file.endswith((".yaml", ".yml")) or "/" in name_or_file:
         return from_mapping(ScenarioConfig, load_yaml(name_or_file), name_or_file)
+    if name_or_file in shipped_scenarios():
+        path = PAPER_FILE.parent / f"{name_or_file}.yaml"
+        return from_mapping(ScenarioConfig, load_yaml(path), path)
     return named_scenario(name_or_file)
 
 

@@ -14,31 +14,57 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from .config import checked, non_negative, positive
+from .config import Range, checked
 from .control.base import JointReference
 from .model import FiveBar, KinematicsError
 from .model import kinematics
 
-PathKind = Literal["circle", "line", "lemniscate", "point-to-point"]
+PathKind = Literal["circle", "line", "lemniscate", "point-to-point", "excite"]
 
 
 class TrajectoryError(ValueError):
     """A path that cannot run: it leaves the workspace or nears a singularity."""
 
 
+# The robot reaches at most l2 + l3 (0.5 m shipped, 4 m with the longest links); beyond 10 m is a typo.
+# Whether a path is reachable is `check_workspace`'s job (exit 4 with the time and the point).
+_POINT = Range(-10.0, 10.0, "m")
+_SIZE = Range(0.0, 10.0, "m", low_open=True)
+MAX_TABLE_CYCLES = 1 << 16   # SampledTrajectory rows (≈ 400 bytes each, 26 MB locked at most): 65 s at 1 kHz
+
+
 @dataclass(frozen=True, kw_only=True)
 class PathConfig:
     kind: PathKind
-    center_m: tuple[float, float] = (0.155, 0.35)     # circle, lemniscate
-    radius_m: float = checked(0.05, positive, "a positive radius (m)")              # circle
-    start_angle_deg: float = 0.0                       # circle: where on the circle t = 0 is
-    half_width_m: float = checked(0.08, positive, "a positive half-width (m)")      # lemniscate, along x
-    half_height_m: float = checked(0.05, positive, "a positive half-height (m)")    # lemniscate, along y
-    start_m: tuple[float, float] = (0.08, 0.33)        # line, point-to-point
-    end_m: tuple[float, float] = (0.23, 0.33)          # line, point-to-point
-    period_s: float = checked(2.0, positive, "a positive period (s)")    # one lap / one back-and-forth at speed 1
-    speed: float = checked(1.0, positive, "a positive speed factor")     # multiplies the path rate
-    ramp_s: float = checked(0.0, non_negative, "a ramp time ≥ 0 (s)")    # speed ramps from rest over this time
+    center_m: tuple[float, float] = checked((0.155, 0.35), _POINT, "a point (x, y), each")     # circle, lemniscate
+    radius_m: float = checked(0.05, _SIZE, "a positive radius")                                 # circle
+    start_angle_deg: float = checked(0.0, Range(-360.0, 360.0, "°"), "an angle")    # circle: where t = 0 is
+    half_width_m: float = checked(0.08, _SIZE, "a positive half-width")                         # lemniscate, along x
+    half_height_m: float = checked(0.05, _SIZE, "a positive half-height")                       # lemniscate, along y
+    start_m: tuple[float, float] = checked((0.08, 0.33), _POINT, "a point (x, y), each")   # line, point-to-point
+    end_m: tuple[float, float] = checked((0.23, 0.33), _POINT, "a point (x, y), each")     # line, point-to-point
+    # one lap / one back-and-forth at speed 1
+    period_s: float = checked(2.0, Range(0.05, 600.0, "s"), "a period")
+    speed: float = checked(1.0, Range(0.0, 10.0, low_open=True), "a positive speed factor")     # multiplies the path rate
+    ramp_s: float = checked(0.0, Range(0.0, 60.0, "s"), "a ramp time")     # speed ramps from rest over this time
+    # excite: a band-limited Fourier series in joint space, harmonic k of the path rate per row
+    # entry (docs/identification.md); the task path is its forward kinematics on `geometry_m`
+    joint_center_deg: tuple[float, float] = checked((100.0, 80.0), Range(-360.0, 360.0, "°"), "an angle, each")
+    joint_sin_deg: tuple[tuple[float, ...], tuple[float, ...]] = checked(((), ()), Range(-90.0, 90.0, "°"),
+                                                                          "an amplitude, each")
+    joint_cos_deg: tuple[tuple[float, ...], tuple[float, ...]] = checked(((), ()), Range(-90.0, 90.0, "°"),
+                                                                          "an amplitude, each")
+    geometry_m: tuple[float, float, float, float, float] = checked((0.310, 0.250, 0.250, 0.250, 0.250),
+                                                                   Range(0.0, 2.0, "m", low_open=True),
+                                                                   "a positive length, each")
+
+    def __post_init__(self):
+        if self.kind == "excite":
+            if len(self.joint_sin_deg[0]) != len(self.joint_sin_deg[1]) or \
+                    len(self.joint_cos_deg[0]) != len(self.joint_cos_deg[1]):
+                raise ValueError("joint_sin_deg and joint_cos_deg need as many harmonics for each motor")
+            if not (any(self.joint_sin_deg[0] + self.joint_sin_deg[1] + self.joint_cos_deg[0] + self.joint_cos_deg[1])):
+                raise ValueError("an excite path needs joint_sin_deg or joint_cos_deg amplitudes")
 
 
 class Path:
@@ -52,7 +78,15 @@ class Path:
             "line": self._line,
             "lemniscate": self._lemniscate,
             "point-to-point": self._min_jerk,
+            "excite": self._excite,
         }[config.kind]
+        if config.kind == "excite":
+            self._geometry = kinematics.Geometry(*config.geometry_m)
+            rad = math.radians
+            n = max(len(config.joint_sin_deg[0]), len(config.joint_cos_deg[0]))
+            rows = [tuple(r) + (0.0,) * (n - len(r)) for r in (*config.joint_sin_deg, *config.joint_cos_deg)]
+            self._harmonics = [(k + 1, rad(a2), rad(a5), rad(b2), rad(b5))
+                               for k, (a2, a5, b2, b5) in enumerate(zip(*rows))]
 
     @property
     def duration_s(self) -> float | None:
@@ -103,6 +137,26 @@ class Path:
         return (c.center_m[0] + a * s, c.center_m[1] + b * s2,
                 a * co, 2 * b * c2, -a * s, -4 * b * s2)
 
+    def _excite(self, phi):
+        # q(φ) = c + Σₖ aₖ·sin(kφ) + bₖ·cos(kφ) per motor, then P = FK(q) with ṗ = J·q', p̈ = J·q'' + J̇q'
+        c = self.config
+        q2, q5 = math.radians(c.joint_center_deg[0]), math.radians(c.joint_center_deg[1])
+        d2 = d5 = dd2 = dd5 = 0.0
+        for k, a2, a5, b2, b5 in self._harmonics:
+            s, co = math.sin(k * phi), math.cos(k * phi)
+            q2 += a2 * s + b2 * co
+            q5 += a5 * s + b5 * co
+            d2 += k * (a2 * co - b2 * s)
+            d5 += k * (a5 * co - b5 * s)
+            dd2 -= k * k * (a2 * s + b2 * co)
+            dd5 -= k * k * (a5 * s + b5 * co)
+        g = self._geometry
+        ls = kinematics.link_state(g, q2, q5, 1)
+        (j11, j12), (j21, j22) = kinematics.jacobian(g, ls)
+        cx, cy = kinematics.task_convective(g, ls, d2, d5)
+        return (ls.px, ls.py, j11 * d2 + j12 * d5, j21 * d2 + j22 * d5,
+                j11 * dd2 + j12 * dd5 + cx, j21 * dd2 + j22 * dd5 + cy)
+
     def _min_jerk(self, t):
         c = self.config
         (x0, y0), (x1, y1) = c.start_m, c.end_m
@@ -120,6 +174,12 @@ def point_to_point(start, end, speed_mps: float) -> Path:
     distance = math.hypot(end[0] - start[0], end[1] - start[1])
     return Path(PathConfig(kind="point-to-point", start_m=tuple(start), end_m=tuple(end),
                            period_s=max(distance / speed_mps, 0.05)))
+
+
+def approach_path(robot: FiveBar, path: Path, speed_mps: float, th2: float, th5: float) -> Path:
+    """The minimum-jerk move from where the motors are to the path's start (the daemon's approach; replay re-derives it)."""
+    x, y, _, _ = robot.forward_kinematics(th2, th5)
+    return point_to_point((x, y), path.sample(0.0)[:2], speed_mps)
 
 
 class JointTrajectory:
@@ -206,11 +266,18 @@ class SampledTrajectory:
         return out
 
 
+def table_cycles(config: PathConfig, dt: float) -> float:
+    """Rows a table of the path's ramp and one period takes at period `dt` (the daemon refuses more
+    than MAX_TABLE_CYCLES: the table is built and locked in memory before the drives enable)."""
+    return (config.ramp_s + config.period_s / config.speed) / dt
+
+
 def joint_trajectory(robot: FiveBar, path: Path, dt: float):
     """The joint references of `path` for a loop of period `dt`: tabulated when the path repeats
-    on the control grid, computed live otherwise (point-to-point moves, odd periods)."""
+    on the control grid, computed live otherwise (point-to-point moves, odd periods, and paths
+    whose table would exceed MAX_TABLE_CYCLES rows)."""
     live = JointTrajectory(robot, path)
-    if path.duration_s is not None:
+    if path.duration_s is not None or table_cycles(path.config, dt) > MAX_TABLE_CYCLES:
         return live
     period_cycles = path.config.period_s / path.config.speed / dt
     if abs(period_cycles - round(period_cycles)) > 1e-9 * period_cycles:

@@ -7,12 +7,15 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master
-from fivebar_rt.loop import STOPPED_STATES, Daemon, simulated_drives
+from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
+from fivebar_rt import report
+from fivebar_rt.loop import Daemon, Outcome, simulated_drives
 from fivebar_rt.safety import Fault, FaultClass
 from support import daemon_config_copy, free_port, wait_port
 
@@ -46,8 +49,7 @@ def daemon_on_sim():
 
     yield make
     for bus, drives, master in made:
-        drives.start_thread()
-        master.shutdown()
+        assert master.shutdown() is None          # the service hook answers the shutdown frames on this thread
         drives.close()
         drives.bus.shutdown()
         bus.shutdown()
@@ -98,8 +100,8 @@ def test_each_injected_fault_ends_in_a_bounded_safe_stop(daemon_on_sim, name, in
     assert outcome.exit_code == int(daemon.fault.fault_class) != 0
     assert daemon.fault.name in outcome.reason
     assert "cycle" in at, (outcome.reason, daemon.messages)
-    assert daemon.stop_started_cycle - at["cycle"] <= detect_cycles
-    assert daemon.stop_done_cycle - daemon.stop_started_cycle <= CONFIG.safety.stop_timeout_cycles
+    assert daemon.seq.stop_started_cycle - at["cycle"] <= detect_cycles
+    assert daemon.stop_done_cycle - daemon.seq.stop_started_cycle <= CONFIG.safety.stop_timeout_cycles
     assert not daemon.stop_unconfirmed or fault in (Fault.HEARTBEAT_LOST, Fault.DRIVE_REBOOTED, Fault.TPDO_MISSING)
     assert any(m.startswith("fivebar-rt: stopping:") for m in daemon.messages)
 
@@ -152,16 +154,13 @@ def _start(*args):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_stops_the_daemon_safely_with_exit_0(tmp_path, sig):
     config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"))
-    proc = _start("run", "--sim", "--config", str(config))
-    lines = []
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        line = proc.stderr.readline()
-        lines.append(line)
-        if "tracking" in line or not line:
-            break
-    assert any("tracking" in line for line in lines), lines
-    time.sleep(0.3)
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--sim", "--config", str(config), "--socket", sock)
+    try:
+        _wait_for_status(sock, "track", timeout_s=60, tracked_s=0.3)   # its own tracked time, not ours
+    except AssertionError:
+        proc.kill()
+        raise AssertionError(proc.communicate(timeout=20))
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -211,9 +210,19 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
     pytest.importorskip("can_remote")
     port = free_port()
     bus = f"remote:ws://127.0.0.1:{port}/"
+    # The drives are a process of their own behind a websocket bridge: on a busy host either may be
+    # starved for 200 ms, which a real drive's 60 ms heartbeat times would (rightly) fault. Patient
+    # heartbeats here; their detection is tested in process (test_fieldbus_master, the faults above).
+    drivers = CONFIG_DIR.parent / "drivers" / "delta_asda"
+    profile = tmp_path / "profile.yaml"
+    profile.write_text((drivers / "profile.yaml").read_text()
+                       .replace("drive_consumer_ms: 60", "drive_consumer_ms: 600")
+                       .replace("master_consumer_ms: 60", "master_consumer_ms: 600")
+                       .replace("eds: delta_asda.eds", f"eds: {drivers / 'delta_asda.eds'}"))
     # Both processes read the same config, so the simulated plant steps the daemon's period per SYNC.
     config = daemon_config_copy(
         tmp_path, ("rate_hz: 1000.0", "rate_hz: 200.0"), ("overrun_streak: 5", "overrun_streak: 10000"),
+        (f"drive_profile: {CONFIG_DIR.parent / 'drivers'}/delta_asda/profile.yaml", f"drive_profile: {profile}"),
         # the bridge adds ms-long stalls on a loaded 2-core machine; loss detection is tested above
         ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 20"),
         ("socket: /run/fivebar_rt/control.sock", "socket: null"),
@@ -225,7 +234,8 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
     try:
         wait_port(port, 10.0)
         drives = _start("simdrive", "--config", str(config), "--bus", bus)
-        time.sleep(1.0)
+        started = drives.stderr.readline()          # its start line: serving (bounded by the process's life)
+        assert "SIGINT/SIGTERM to stop" in started, started + drives.stderr.read()
         # A real bus and incremental encoders: no enable without a calibration (nothing moves) ...
         refused = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
         out, err = refused.communicate(timeout=60)
@@ -251,20 +261,39 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
                 proc.wait(5)
 
 
+def _wait_for_status(sock: str, state: str, timeout_s: float = 30.0, tracked_s: float = 0.0) -> dict:
+    """Poll the operator socket until the daemon reports `state` (and at least `tracked_s` tracked); bounded."""
+    from fivebar_rt.ops.client import OperatorError, request
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            status = request(sock, "status")
+            if status.get("state") == state and (status.get("tracking") or {}).get("tracked_s", 0.0) >= tracked_s:
+                return status
+        except (OperatorError, OSError):
+            pass
+        time.sleep(0.02)
+    raise AssertionError(f"{sock}: never reported state {state!r} (tracked ≥ {tracked_s} s) within {timeout_s} s")
+
+
 def test_sigterm_during_setup_never_enables_the_drives(tmp_path):
     """A drive that never answers keeps the daemon in boot; SIGTERM then ends it with exit 0, nothing enabled."""
-    proc = _start("run", "--bus", f"virtual:silent-{os.getpid()}", "--socket", str(tmp_path / "s.sock"))
-    time.sleep(1.5)   # inside the 3 s boot timeout
+    # A boot timeout well beyond a host stall: the signal lands in set-up (which ends at the timeout).
+    config = daemon_config_copy(tmp_path, ("boot_timeout_s: 3.0", "boot_timeout_s: 8.0"))
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--config", str(config), "--bus", f"virtual:silent-{os.getpid()}", "--socket", sock)
+    _wait_for_status(sock, "setup")    # the set-up handlers are in place before the socket answers
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, out + err
     assert "stop during set-up (signal SIGTERM): drives not enabled" in out + err
     assert "Traceback" not in err
 
 
 def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
-    """Each cycle burns 1.2 ms of this thread's CPU: five such cycles in a row stop the robot (exit 13).
-    Host pauses, by contrast, are counted but not faulted (they do not use our CPU)."""
+    """Each cycle burns 1.2 ms of this thread's CPU: the loop's own code is too slow, the robot stops (exit 13)
+    within half the judging window. Host pauses, by contrast, are counted but not faulted."""
     daemon, drives, master = daemon_on_sim(duration_s=3.0, overrun_streak=5)
     compute = daemon.step.compute
 
@@ -278,7 +307,8 @@ def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
     outcome = daemon.run()
     assert daemon.fault is Fault.OVERRUN_STREAK, outcome.reason
     assert outcome.exit_code == FaultClass.TIMING == 13
-    assert daemon.stop_started_cycle - daemon.motion_start_cycle <= 5 + 2
+    # judged over a window (rt.OwnSlowness): half of it slow by our own CPU, then the streak counts
+    assert daemon.seq.stop_started_cycle - daemon.seq.motion_start_cycle <= daemon.own_slowness.window // 2 + 2
     assert all(s in STOPPED_STATES for s in master.states())
 
 
@@ -301,11 +331,46 @@ def test_the_log_section_of_the_config_reaches_the_writer(tmp_path):
     parts = log_parts(tmp_path / "run.mcap")
     assert len(parts) == len(list(tmp_path.glob("run*.mcap")))
     logged = read_log(tmp_path / "run.mcap", all_parts=True, strict=True)
-    t = logged["t"]
-    # a new part each time a record's t is 0.5 s past its part's first (the approach has t < 0)
+    t = logged["t"][np.isfinite(logged["t"])]   # the enable cycles have no path time yet (NaN)
+    # a new part each time a record's t is 0.5 s past its part's first finite t (the approach has t < 0)
     assert len(parts) == int((t[-1] - t[0]) // 0.5) + 1 >= 5
     for part in parts[:-1]:
         span = read_log(part, strict=True)["t"]
+        span = span[np.isfinite(span)]
         assert 0.49 <= span[-1] - span[0] < 0.5
     assert logged.salvage.cycle_gaps == 0 and len(logged) == logged["cycle"][-1] + 1
     assert "/fivebar/scene" not in (tmp_path / "run.mcap").read_bytes().decode("latin-1")
+
+
+def test_host_stalls_of_the_whole_process_are_late_wakes_not_drive_faults(tmp_path):
+    """SIGSTOP the `run --sim` process for 150 ms, three times while it tracks, with the shipped
+    config: the in-process drives run on simulated time and the master does not count its own stall
+    against their heartbeats, so the run ends at its duration with exit 0 and the stalls counted."""
+    sock = str(tmp_path / "s.sock")
+    proc = _start("run", "--sim", "--duration", "6", "--socket", sock)
+    try:
+        _wait_for_status(sock, "track", timeout_s=60)
+        for _ in range(3):
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.15)
+            proc.send_signal(signal.SIGCONT)
+            time.sleep(0.3)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, out + err
+    assert "stopped: duration reached (exit code 0)" in out
+    missed = int(out.split("missed deadlines: ")[1].split()[0])
+    assert missed >= 3 * 100, out       # each 150 ms stall skips ~150 deadlines of 1 ms
+    assert float(out.split("tracking error: RMS ")[1].split(" mm")[0]) <= 0.2
+
+
+def test_a_summary_before_any_tracking_has_no_nan(daemon_on_sim):
+    """No samples, no number: the summary says so instead of printing nan (and status has null)."""
+    daemon, drives, master = daemon_on_sim()
+    text = report.summary_text(daemon, Outcome(0, "signal SIGTERM"))
+    assert "nan" not in text.lower()
+    assert "tracking error: no tracking yet" in text and "no cycles timed yet" in text
+    assert daemon.tracking_rms_mm is None and report.status(daemon)["tracking"]["rms_mm"] is None

@@ -12,9 +12,11 @@ import time
 
 import pytest
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, FieldbusError, Master, load_profile, open_bus
-from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
+from fivebar_rt.sim.drives import SimDriveSet
+from fivebar_rt.sim.plant import StandInPlant
 
 PROFILE = os.environ.get("FIVEBAR_PROFILE", str(REPO_ROOT / "drivers/delta_asda/profile.yaml"))
 AXES = (AxisConfig(node_id=1, direction=1, zero_offset_rad=math.radians(100)),
@@ -59,10 +61,10 @@ class Rig:
         finally:
             self.sim.stop_thread()
 
-    def cycle(self, t2=0.0, t5=0.0, pace=False):
+    def cycle(self, t2=0.0, t5=0.0, pace=False, wait_s=None):
         start = time.monotonic_ns()
         self.master.send_sync()
-        fb = self.master.collect(start + int(0.6 * self.period_ns))
+        fb = self.master.collect(start + (int(0.6 * self.period_ns) if wait_s is None else int(wait_s * 1e9)))
         self.master.command(t2, t5)
         if pace:                                    # real time, for heartbeat timeouts
             while time.monotonic_ns() < start + self.period_ns:
@@ -78,8 +80,8 @@ class Rig:
         raise AssertionError(f"not reached within {max_cycles} cycles: {self.master.states()}")
 
     def enable(self):
-        self.master.request_enable()
-        return self.until(lambda fb: self.master.enabled(), 20)
+        self.master.enable()
+        return self.until(lambda fb: self.master.power() is Power.ENABLED, 20)
 
     def close(self):
         self.master.shutdown()
@@ -210,11 +212,11 @@ def test_tpdo_missing_streak(running):
     for n in range(1, 6):
         fb = rig.cycle()
         assert fb.axes[0].fresh and not fb.axes[1].fresh
-        assert fb.axes[1].missed_streak == n and fb.axes[0].missed_streak == 0
+        assert fb.axes[1].stale_cycles == n and fb.axes[0].stale_cycles == 0
         assert not fb.complete
     rig.sim.drop_tpdo(2)
     fb = rig.cycle()
-    assert fb.axes[1].fresh and fb.axes[1].missed_streak == 0
+    assert fb.axes[1].fresh and fb.axes[1].stale_cycles == 0
 
 
 def test_tpdo_dropped_every_third_cycle(running):
@@ -226,11 +228,12 @@ def test_tpdo_dropped_every_third_cycle(running):
 
 def test_tpdo_delay_inside_and_beyond_the_deadline(running):
     rig = running
-    rig.sim.delay_tpdo(1, 200)                  # 200 µs < 600 µs deadline: late but in time
-    fbs = [rig.cycle() for _ in range(5)]
+    rig.sim.delay_tpdo(1, 200)                  # 200 µs after SYNC, inside a deadline 0.3 s away (stall-proof)
+    fbs = [rig.cycle(wait_s=0.3) for _ in range(5)]
     assert all(fb.axes[0].fresh for fb in fbs)
-    rig.sim.delay_tpdo(1, 5000)                 # beyond the period: never in time, replaced at the next SYNC
-    streaks = [rig.cycle().axes[0].missed_streak for _ in range(5)]
+    assert rig.sim.drive(1).stats["tpdo_delayed"] >= 5
+    rig.sim.delay_tpdo(1, 10e6)                 # 10 s, beyond any period: never in time, replaced at the next SYNC
+    streaks = [rig.cycle().axes[0].stale_cycles for _ in range(5)]
     assert streaks == [1, 2, 3, 4, 5]
     assert rig.sim.drive(1).stats["tpdo_superseded"] >= 4
     rig.sim.delay_tpdo(1, 0)
@@ -240,11 +243,34 @@ def test_tpdo_delay_inside_and_beyond_the_deadline(running):
 def test_drive_heartbeat_lost(running, profile):
     rig = running
     rig.sim.stop_heartbeat(2)
-    limit = profile.heartbeat.master_consumer_ms + 40      # cycles of 1 ms, paced in real time
-    n = rig.until(lambda fb: fb.heartbeat_lost, limit, pace=True)
+    start = time.monotonic_ns()
+    rig.until(lambda fb: fb.heartbeat_lost, 10 * profile.heartbeat.master_consumer_ms, pace=True)   # a bound
+    waited_ms = (time.monotonic_ns() - start) / 1e6
     fb = rig.master.feedback
     assert fb.heartbeat_lost == {2} and fb.axes[1].heartbeat_lost and not fb.axes[0].heartbeat_lost
-    assert n >= profile.heartbeat.master_consumer_ms - profile.heartbeat.drive_producer_ms - 5
+    # not before the consumer time since the last heartbeat (at most one producer period before the stop)
+    assert waited_ms >= profile.heartbeat.master_consumer_ms - profile.heartbeat.drive_producer_ms - 1
+
+
+def test_the_masters_own_stall_is_not_held_against_the_drives(profile):
+    """The whole process pauses (here: nothing runs for 5 consumer times), drives on simulated time as in
+    `run --sim`: no heartbeat is lost, the pause is counted as the master's own, and a drive that really
+    stops its heartbeat afterwards is still reported after the consumer time of running cycles."""
+    rig = Rig(profile, clock="sync")
+    try:
+        rig.setup()
+        rig.enable()
+        for _ in range(20):
+            rig.cycle(pace=True)
+        time.sleep(5 * profile.heartbeat.master_consumer_ms / 1000)
+        fbs = [rig.cycle(pace=True) for _ in range(3 * profile.heartbeat.master_consumer_ms)]
+        assert not any(fb.heartbeat_lost for fb in fbs) and rig.master.power() == Power.ENABLED
+        assert rig.master.feedback.own_stall_ns >= 4 * profile.heartbeat.master_consumer_ms * 1_000_000
+        rig.sim.stop_heartbeat(2)
+        rig.until(lambda fb: fb.heartbeat_lost, 10 * profile.heartbeat.master_consumer_ms, pace=True)
+        assert rig.master.feedback.heartbeat_lost == {2}
+    finally:
+        rig.close()
 
 
 def test_emcy_and_fault_then_fault_reset(running):
@@ -261,8 +287,8 @@ def test_emcy_and_fault_then_fault_reset(running):
     rig.cycle(0.5, 0.5)
     rig.cycle()
     assert rig.sim.drive(2).active_units == 0 and rig.sim.drive(1).active_units != 0
-    # request_enable resets the fault (rising edge of bit 7) and walks back to Operation enabled
-    n = rig.until(lambda fb: rig.master.enabled(), 20)
+    # enable resets the fault (rising edge of bit 7) and walks back to Operation enabled
+    n = rig.until(lambda fb: rig.master.power() is Power.ENABLED, 20)
     assert n <= 14
     assert fb.emcy[-1].code == 0x0000                                  # "error reset" EMCY
 
@@ -270,8 +296,8 @@ def test_emcy_and_fault_then_fault_reset(running):
 def test_master_silent_drive_stops_itself(running, profile):
     """Consumer heartbeat 0x1016: the drives fault if the master's heartbeat stops."""
     rig = running
-    end = time.monotonic() + (profile.heartbeat.drive_consumer_ms + 60) / 1000
-    while time.monotonic() < end and rig.sim.drive(1).state != CiA402State.FAULT:
+    end = time.monotonic() + 10 + profile.heartbeat.drive_consumer_ms / 1000       # a bound, not a speed
+    while time.monotonic() < end and not all(rig.sim.drive(n).state == CiA402State.FAULT for n in (1, 2)):
         rig.sim.poll()                                   # drives keep running, the master is silent
         time.sleep(0.001)
     for n in (1, 2):
@@ -307,15 +333,30 @@ def test_quick_stop_and_disable_reach_their_states(rig):
     rig.setup()
     rig.enable()
     rig.cycle(0.5, 0.5)
-    rig.master.request_quick_stop()
+    rig.master.quick_stop()
+    assert rig.master.power() is Power.ENABLED
     n = rig.until(lambda fb: all(s == CiA402State.QUICK_STOP_ACTIVE for s in rig.master.states()), 4)
-    assert n <= 3
+    assert n <= 3 and rig.master.power() is Power.QUICK_STOPPED
     assert rig.sim.drive(1).active_units == 0
     n = rig.until(lambda fb: all(s == CiA402State.SWITCH_ON_DISABLED for s in rig.master.states()), 8)
-    rig.enable()
-    rig.master.request_disable()
+    assert rig.master.power() is Power.DISABLED
+    rig.master.enable()
+    seen = []
+    rig.until(lambda fb: seen.append(rig.master.power()) or seen[-1] is Power.ENABLED, 20)
+    assert seen[0] is Power.DISABLED and Power.CHANGING in seen     # Switched on: neither enabled nor stopped
+    rig.master.disable()
     n = rig.until(lambda fb: all(s == CiA402State.SWITCH_ON_DISABLED for s in rig.master.states()), 4)
-    assert n <= 3
+    assert n <= 3 and rig.master.power() is Power.DISABLED
+
+
+def test_shutdown_on_a_bus_that_failed_reports_it_and_does_not_raise(rig):
+    rig.setup()
+    rig.enable()
+    rig.mbus.shutdown()                                 # the master's bus is gone (adapter unplugged)
+    problem = rig.master.shutdown()
+    assert problem.startswith("shutdown: the bus failed, the drives' disable is not confirmed: ")
+    assert not rig.master.running
+    assert rig.master.shutdown() is None                # idempotent: nothing left to do
 
 
 # --- malformed frames, boot and SDO errors -----------------------------------------------
@@ -329,7 +370,7 @@ def test_malformed_frames_are_counted_and_ignored(running):
     after = fb.counters()
     assert after["malformed"] - before["malformed"] == 1 + 3 + 1     # short TPDO, 3 garbage, error frame
     assert after["unknown"] - before["unknown"] == 2                  # 0x4FF and a 29-bit id
-    assert all(g.complete for g in good) and rig.master.enabled()
+    assert all(g.complete for g in good) and rig.master.power() is Power.ENABLED
     assert fb.axes[0].angle_rad == pytest.approx(rig.plant.th2, abs=2 * rig.profile.rad_per_count)
 
 

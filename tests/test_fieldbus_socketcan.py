@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, Master, load_profile, open_bus
 
@@ -37,7 +38,8 @@ pytestmark = pytest.mark.skipif(_reason is not None, reason=_reason or "")
 
 
 def test_master_and_simulated_drives_on_vcan():
-    from fivebar_rt.sim.drives import SimDriveSet, StandInPlant
+    from fivebar_rt.sim.drives import SimDriveSet
+    from fivebar_rt.sim.plant import StandInPlant
 
     profile = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
     axes = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))
@@ -51,14 +53,14 @@ def test_master_and_simulated_drives_on_vcan():
         master.configure()
         master.start()
         sim.stop_thread()
-        master.request_enable()
+        master.enable()
         complete = 0
         for _ in range(200):
             t = time.monotonic_ns()
             master.send_sync()
             complete += master.collect(t + 600_000).complete
             master.command(0.1, 0.1)
-        assert master.enabled()
+        assert master.power() is Power.ENABLED
         assert complete >= 190
     finally:
         master.shutdown()

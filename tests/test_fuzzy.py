@@ -1,4 +1,4 @@
-"""The fuzzy engine of the FSMC (DESIGN §3): exact inference, its fast path, its config."""
+"""The fuzzy engine of the FSMC (docs/fuzzy.md): exact inference, its fast path, its config."""
 import copy
 import re
 
@@ -8,7 +8,7 @@ import pytest
 from fivebar_rt.config import ConfigError, load_yaml
 from fivebar_rt.control.fuzzy import PAPER_CONFIG, FuzzySystem, FuzzySurface, paper_fuzzy
 
-# DESIGN §3 / the paper's Table 2, typed in again here so the config is checked against it.
+# The paper's Table 2 (docs/fuzzy.md), typed in again here so the config is checked against it.
 LABELS = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
 PAPER_RULES = (  # rows ṡ, columns s
     ("PB", "PB", "PB", "ZE", "ZE", "ZE", "ZE"),
@@ -229,7 +229,7 @@ DELETE = object()
         (("sets", "NB"), -1.5, "f.yaml: sets.NB: expected the first peak at -1"),
         (("sets", "PB"), 0.9, "f.yaml: sets.PB: expected the last peak at 1"),
         (("sets", "PM"), "2/3", "f.yaml: sets.PM: expected a number"),
-        (("sets",), {"ZE": 0.0}, "f.yaml: sets: expected at least 2 sets"),
+        (("sets",), {"ZE": 0.0}, "f.yaml: sets: expected 2..15 sets"),
         (("conjunction",), "product", "f.yaml: conjunction: expected one of 'min'"),
         (("defuzzification",), "mom", "f.yaml: defuzzification: expected one of 'centroid'"),
         (("aggregation",), DELETE, "f.yaml: aggregation: missing key"),

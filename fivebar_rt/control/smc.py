@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 from math import tanh
 
-from ..config import checked, non_negative, positive, required
+from ..config import Range, checked, required
 from ..model import FiveBar
 from .base import ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
@@ -28,37 +28,49 @@ FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this 
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
 
-@dataclass(frozen=True, kw_only=True)
-class SMCGains:
-    lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
-    k_nm: float = required(positive, "a positive switching gain (N·m)")
-    phi_radps: float = required(positive, "a positive boundary-layer width (rad/s)")
-    sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
-    disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
-    payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
-    payload_max_kg: float = checked(2.0, positive, "a positive bound on the payload estimate (kg)")
-    approach_speed_radps: float = checked(0.0, non_negative, "a speed ≥ 0 (rad/s; 0 = the paper's surface)")
-    friction_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
+# Gain ranges (docs/config.md): wide enough for any tuning of this robot, narrow enough that a typo
+# of a few orders of magnitude is refused. The daemon also holds k_nm / kf_nm to the torque limit and
+# the filter cut-offs below its Nyquist rate (daemon_config.check_daemon_config).
+_SLOPE = Range(0.0, 500.0, "1/s", low_open=True)
+_GAIN_NM = Range(0.0, 100.0, "N·m", low_open=True)
+_CUTOFF = Range(0.0, 1000.0, "Hz", low_open=True)
+_CUTOFF0 = Range(0.0, 1000.0, "Hz")
+_ADAPT = Range(0.0, 1e4)
+_PAYLOAD = Range(0.0, 10.0, "kg", low_open=True)
+_APPROACH = Range(0.0, 20.0, "rad/s")
 
 
 @dataclass(frozen=True, kw_only=True)
-class FSMCGains:
-    lambda_per_s: float = required(positive, "a positive sliding-surface slope (1/s)")
-    kf_nm: float = required(positive, "a positive fuzzy output gain (N·m)")
-    s_range_radps: float = required(positive, "a positive normalisation range of s (rad/s)")
-    sdot_range_radps2: float = required(positive, "a positive normalisation range of ṡ (rad/s²)")
-    sdot_filter_hz: float = checked(50.0, positive, "a positive cut-off frequency (Hz)")
-    disturbance_observer_hz: float = checked(0.0, non_negative, "a cut-off frequency ≥ 0 (Hz; 0 = off)")
-    payload_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
-    payload_max_kg: float = checked(2.0, positive, "a positive bound on the payload estimate (kg)")
-    approach_speed_radps: float = checked(0.0, non_negative, "a speed ≥ 0 (rad/s; 0 = the paper's surface)")
-    friction_adaptation: float = checked(0.0, non_negative, "an adaptation gain ≥ 0 (0 = off)")
+class SlidingGains:
+    """What both sliding laws share: the surface, the ṡ filter and the options beyond the paper (0 = off)."""
+    lambda_per_s: float = required(_SLOPE, "a positive sliding-surface slope")
+    sdot_filter_hz: float = checked(50.0, _CUTOFF, "a positive cut-off frequency")
+    disturbance_observer_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
+    payload_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
+    payload_max_kg: float = checked(2.0, _PAYLOAD, "a positive bound on the payload estimate")
+    approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
+    friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SMCGains(SlidingGains):
+    k_nm: float = required(_GAIN_NM, "a positive switching gain")
+    phi_radps: float = required(Range(0.0, 100.0, "rad/s", low_open=True), "a positive boundary-layer width")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FSMCGains(SlidingGains):
+    kf_nm: float = required(_GAIN_NM, "a positive fuzzy output gain")
+    s_range_radps: float = required(Range(0.0, 100.0, "rad/s", low_open=True), "a positive normalisation range of s")
+    sdot_range_radps2: float = required(Range(0.0, 1e6, "rad/s²", low_open=True),
+                                        "a positive normalisation range of ṡ")
 
 
 class _SlidingBase:
-    def __init__(self, robot: FiveBar, gains, dt: float):
+    def __init__(self, robot: FiveBar, gains: SlidingGains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
         self.mass_and_bias = robot.mass_and_bias_at
+        self.friction = robot.friction   # the model's identified motor friction, fed forward in T̂ (None: none)
         self.lam, self.speed = gains.lambda_per_s, gains.approach_speed_radps
         # Discrete first-order low-passes with the configured cut-offs.
         self.sdot_alpha = 1.0 - math.exp(-2.0 * math.pi * gains.sdot_filter_hz * dt)
@@ -145,6 +157,11 @@ class _SlidingBase:
                     c2, c5 = c2 if c2 > 0.0 else 0.0, c5 if c5 > 0.0 else 0.0
                     self.coulomb2, self.coulomb5 = c2, c5
                 p2, p5 = p2 + c2 * r2, p5 + c5 * r5
+        f = self.friction
+        if f is not None:
+            (fv2, fv5), (fc2, fc5), eps = f.viscous_nms, f.coulomb_nm, f.coulomb_smoothing_radps
+            p2 += fv2 * w2 + fc2 * tanh(w2 / eps)
+            p5 += fv5 * w5 + fc5 * tanh(w5 / eps)
         if self.dob_alpha:
             if self.prev_w2 is not None:
                 # What neither the model nor the estimates explain.

@@ -9,7 +9,7 @@ Two tables from the standard drive everything here:
 The host never waits on the bus: `next_controlword(target, state, last_cw)`
 is a pure function the master calls once per cycle with the state it last
 saw, so each `command()` call moves the drive one step towards the target
-(cf. DESIGN §8, what to avoid: setters that busy-wait on the bus).
+(docs/architecture.md §5, what to avoid: setters that busy-wait on the bus).
 """
 from __future__ import annotations
 
@@ -33,6 +33,9 @@ class CiA402State(enum.IntEnum):
 
 
 S = CiA402State
+
+#: No torque: what the daemon's stop sequence waits for (hardware.Power.DISABLED).
+STOPPED_STATES = frozenset({S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.NOT_READY_TO_SWITCH_ON, S.FAULT})
 
 #: Statusword mask/value per state (CiA 402, statusword bits 0-3, 5, 6).
 STATUSWORD_PATTERNS: tuple[tuple[int, int, CiA402State], ...] = (

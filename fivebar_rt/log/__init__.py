@@ -2,7 +2,7 @@
 
     from fivebar_rt.log import CYCLE_FIELDS, Flag, LogWriter, LogReader, read_log, LogError
 
-See docs/log-format.md for the file format, the flag bits and the measurements.
+See docs/log-format.md for the file format and the flag bits, docs/log-benchmarks.md for the measurements.
 """
 from .reader import Event, Log, LogReader, SalvageReport, log_parts, read_log
 from .record import (
@@ -22,7 +22,9 @@ from .record import (
     phase_of,
     unpack_cycle,
 )
-from .writer import DirectLogWriter, LogError, LogSettings, LogWriter, part_path
+from .direct import DirectLogWriter
+from .sink import LogError, LogSettings, part_path
+from .writer import LogWriter
 
 __all__ = [
     "CYCLE_FIELDS", "CYCLE_FIELD_NAMES", "CYCLE_INDEX", "CYCLE_SIZE", "CYCLE_TOPIC", "CYCLE_UNITS",

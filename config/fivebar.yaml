@@ -50,6 +50,10 @@ log:
   rotate_mb: null                # start a new part (run.001.mcap, ...) past this size (MB); null: never
   rotate_s: null                 # ... or past this much logged time (s); null: never
   scene_hz: 20.0                 # /fivebar/scene (the linkage for Foxglove's 3D panel) rate; 0: none
+  live_port: null                # the live view for Foxglove (ws://live_host:live_port; 0: any free port;
+                                 # `run --live PORT`), served by the logger process; null: none
+  live_host: 127.0.0.1           # loopback: the view has no authentication (docs/operator.md)
+  live_hz: 50.0                  # /fivebar/cycle messages per second in the live view (events and scene: all)
   on_failure: stop               # logger dead or disk full: stop (LOG_FAILED, exit 15); continue: track unlogged
 
 sim:                             # only for `run --sim` and `simdrive`: the simulated robot

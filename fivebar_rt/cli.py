@@ -370,6 +370,10 @@ def cmd_run(args) -> int:
         scenario = load_scenario(args.scenario)
         config = config.replace(trajectory=dataclasses.replace(config.trajectory, path=scenario.path))
         plant = scenario.plant
+    if args.live is not None:
+        if not (args.log or config.log.path):
+            raise UserError("--live: the logger process serves the live view: give --log FILE (or log.path)")
+        config = config.replace(log=dataclasses.replace(config.log, live_port=args.live))
     outcome, summary = run(config, sim=args.sim, plant=plant, duration_s=args.duration,
                            log_path=args.log or config.log.path, socket_path=args.socket or CONFIGURED)
     console.out(summary)        # a closed stdout costs the summary line, never the run's exit code
@@ -387,7 +391,19 @@ def add_run(sub) -> None:
     p.add_argument("--controller", metavar="NAME", help="ctc, smc or fsmc (default: the config's)")
     p.add_argument("--log", metavar="MCAP", help="log every cycle to this file (default: the config's log.path)")
     p.add_argument("--socket", metavar="PATH", help="operator socket (default: the config's operator.socket)")
+    p.add_argument("--live", type=_port, metavar="PORT",
+                   help="serve the live view for Foxglove on log.live_host:PORT (0: any free port; needs a log)")
     p.set_defaults(func=cmd_run)
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 0..65535, got {text!r}")
+    return port
 
 
 def _positive_float(text: str) -> float:

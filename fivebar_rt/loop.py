@@ -480,6 +480,9 @@ def _start_log(stack: contextlib.ExitStack, config: DaemonConfig, path: str, sim
                     linkage=(robot.geometry, robot.assembly), **config.log.writer_settings())
     log.start()
     stack.callback(_close_log, log, say)
+    if config.log.live_port is not None:
+        say(f"fivebar-rt: live view: {log.live_url} (Foxglove: Open connection, Foxglove WebSocket)" if log.live_url
+            else "fivebar-rt: warning: the live view did not start (the log's events say why)")
     return log
 
 

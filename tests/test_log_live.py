@@ -3,6 +3,7 @@ import threading
 
 import pytest
 
+from fivebar_rt.log import Phase, phase_of
 from fivebar_rt.log.live import LiveView, LiveViewError
 from fivebar_rt.log.record import (CYCLE_FIELD_NAMES, CYCLE_SCHEMA, CYCLE_SCHEMA_NAME, CYCLE_TOPIC, EVENT_TOPIC,
                                    decode_event, encode_event, pack_cycle, unpack_cycle)
@@ -62,3 +63,47 @@ def test_an_address_in_use_is_one_line():
             LiveView("127.0.0.1", first.port, live_hz=10.0, rate_hz=1000.0)
     finally:
         first.close()
+
+
+def test_a_running_daemon_is_watched_live_with_the_files_messages(tmp_path):
+    """`run --sim --log --live 0`: a client connects to the URL the daemon prints, receives decimated cycles,
+    the linkage and the stop event while it runs; each live cycle is byte for byte the file's record."""
+    import json
+    import signal
+
+    from mcap.reader import make_reader
+
+    from test_log_daemon import finish, start, test_config, wait_for_line
+
+    path = tmp_path / "run.mcap"
+    daemon = start("run", "--sim", "--config", test_config(tmp_path, live_hz=50.0), "--duration", "120",
+                   "--log", path, "--live", "0")
+    lines: list[str] = []
+    try:
+        url = wait_for_line(daemon, r"live view: ws://", lines).split("live view: ")[1].split()[0]
+        assert url.startswith("ws://127.0.0.1:")
+        sent = {}
+
+        def enough(got):   # tracked a while: ask for the stop, then wait for its event
+            tracked = [d for t, _, d in got if t == CYCLE_TOPIC and phase_of(unpack_cycle(d)[-1]) == Phase.TRACK]
+            if len(tracked) >= 20 and sum(t == SCENE_TOPIC for t, _, _ in got) >= 3 and not sent:
+                daemon.send_signal(signal.SIGTERM)
+                sent["at"] = len(got)
+            return any(t == EVENT_TOPIC and "stopping: signal SIGTERM" in decode_event(d)[3] for t, _, d in got)
+        channels, got = collect(url, {CYCLE_TOPIC, EVENT_TOPIC, SCENE_TOPIC}, enough, timeout_s=120)
+        out, err = finish(daemon)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+            daemon.wait(10)
+    assert daemon.returncode == 0, "".join(lines) + err
+    assert sent, "the live view never showed the robot tracking"
+    live = {int(unpack_cycle(d)[0]): d for t, _, d in got if t == CYCLE_TOPIC}
+    assert all(k % 20 == 0 for k in live)                              # 1 kHz decimated to 50 Hz
+    with open(path, "rb") as f:
+        in_file = {int(unpack_cycle(m.data)[0]): m.data for _, c, m in make_reader(f).iter_messages()
+                   if c.topic == CYCLE_TOPIC}
+    assert live and all(in_file[k] == d for k, d in live.items())       # the file's own bytes
+    scenes = [json.loads(d) for t, _, d in got if t == SCENE_TOPIC]
+    assert all(s["entities"][0]["frame_id"] == "fivebar" for s in scenes)
+    assert channels[SCENE_TOPIC]["schemaName"] == "foxglove.SceneUpdate"

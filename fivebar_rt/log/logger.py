@@ -27,6 +27,7 @@ from .ring import (
     FAILED,
     FINISHED,
     HEADER_BYTES,
+    LIVE_PORT,
     PART,
     RUNNING,
     SLOT,
@@ -82,6 +83,8 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
         set_error(buf, hdr, str(exc))
         hdr[STATE] = FAILED
         return
+    if settings.live_port is not None:
+        _start_live_view(sink, settings, params["rate_hz"], hdr)
     hdr[STATE] = RUNNING
     cap = params["capacity"]
     parent = params["parent_pid"]
@@ -151,3 +154,14 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
     hdr[WRITTEN] = hdr[DURABLE] = sink.cycles_total
     hdr[PART] = sink.part
     hdr[STATE] = FINISHED
+
+
+def _start_live_view(sink: McapSink, settings: LogSettings, rate_hz: float, hdr) -> None:
+    """Serve the live view from this process; one that cannot start is an event, not a failed log."""
+    from .live import LiveView, LiveViewError
+    try:
+        sink.live = LiveView(settings.live_host, settings.live_port, settings.live_hz, rate_hz)
+    except LiveViewError as exc:
+        sink.event(0, float("nan"), "info", f"live view not started: {exc}", 0)
+        return
+    hdr[LIVE_PORT] = sink.live.port

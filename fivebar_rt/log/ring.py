@@ -30,6 +30,7 @@ WRITTEN = 25     # consumer: cycle records written to the file
 PART = 26        # consumer: current part number
 ERRLEN = 27      # consumer: bytes of error text at ERR_OFF
 DURABLE = 28     # consumer: cycle records in chunks handed to the OS (what survives the logger's death)
+LIVE_PORT = 29   # consumer: the live view's bound TCP port (0: none)
 ERR_OFF = 256
 ERR_MAX = 768
 HEADER_BYTES = 1024

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from ..config import ConfigError, checked, from_mapping, positive
+from ..config import ConfigError, Range, checked, from_mapping, positive
 from .record import (
     CYCLE_INDEX,
     CYCLE_OFFSETS,
@@ -87,6 +87,10 @@ class LogSettings:
     chunk_kib: int = checked(1024, lambda v: 16 <= v <= 1 << 16, "16..65536 KiB (held in memory until written)")
     fsync: bool = False
     scene_hz: float = checked(20.0, lambda v: v >= 0, "a rate ≥ 0 (Hz) for /fivebar/scene; 0: no scene channel")
+    # The live view (log/live.py): Foxglove connects to ws://live_host:live_port while the daemon runs.
+    live_port: int | None = checked(None, Range(0, 65535, nullable=True), "a TCP port (0: any free one)")
+    live_host: str = "127.0.0.1"          # loopback unless configured otherwise: the view has no authentication
+    live_hz: float = checked(50.0, Range(0.0, 1000.0, "Hz", low_open=True), "a rate of /fivebar/cycle messages")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
@@ -176,6 +180,7 @@ class McapSink:
         self._file = None
         self._next_flush = 0.0
         self._dirty = False
+        self.live = None   # a log.live.LiveView the logger process attaches (log.live_port): gets every message too
 
     # -- files
     def open(self) -> None:
@@ -306,6 +311,8 @@ class McapSink:
         ns = self._log_time(t, cycle)
         self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
         self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
+        if self.live is not None:
+            self.live.cycle(data, cycle, ns)
         if self._scene_every and cycle % self._scene_every == 0:
             self._scene(data, ns)
         if self._part_first is None:
@@ -332,12 +339,16 @@ class McapSink:
             scene = scene_update(ns, points, x_ref, y_ref)
             self._writer.add_message(self.scene_channel, ns, scene, ns, self._scenes & 0xFFFFFFFF)
             self._chunk_bytes += _MESSAGE_OVERHEAD + len(scene)
+            if self.live is not None:
+                self.live.scene(scene, ns)
             self._scenes += 1
 
     def event(self, cycle: int, t: float, kind: str, text: str, code: int = 0) -> None:
         ns = self._log_time(t, cycle)
         data = encode_event(cycle, t, kind, text, code)
         self._writer.add_message(self.event_channel, ns, data, ns, self.events_total & 0xFFFFFFFF)
+        if self.live is not None:
+            self.live.event(data, ns)
         self._part_events += 1
         self.events_total += 1
         self._dirty = True
@@ -359,4 +370,7 @@ class McapSink:
                     self._rotate_due = True
 
     def close(self, reason: str = "closed", dropped: int = 0) -> None:
+        if self.live is not None:   # first: clients see the run end; the file is finalised below
+            self.live.close()
+            self.live = None
         self._close_part(reason, dropped)

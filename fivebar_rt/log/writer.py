@@ -42,6 +42,7 @@ from .ring import (
     EVT,
     FINISHED,
     HEADER_BYTES,
+    LIVE_PORT,
     PART,
     RUNNING,
     SLOT,
@@ -67,12 +68,14 @@ class LogWriter:
                  flush_interval_s: float = 1.0, rotate_mb: float | None = None,
                  rotate_s: float | None = None, capacity: int = 16384, *,
                  compression: str = "zstd", chunk_kib: int = 1024, fsync: bool = False,
-                 scene_hz: float = 20.0, linkage=None, overwrite: bool = False, cpu_affinity=None,
+                 scene_hz: float = 20.0, live_port: int | None = None, live_host: str = "127.0.0.1",
+                 live_hz: float = 50.0, linkage=None, overwrite: bool = False, cpu_affinity=None,
                  start_timeout_s: float = 20.0):
         self.settings = checked_settings("LogWriter", rate_hz, flush_interval_s=flush_interval_s,
                                           rotate_mb=rotate_mb, rotate_s=rotate_s, capacity=capacity,
                                           compression=compression, chunk_kib=chunk_kib, fsync=fsync,
-                                          scene_hz=scene_hz)
+                                          scene_hz=scene_hz, live_port=live_port, live_host=live_host,
+                                          live_hz=live_hz)
         self.path = Path(path)
         self.linkage = linkage
         self._config_yaml = config_yaml(config)
@@ -325,6 +328,12 @@ class LogWriter:
             text = (f"FAILED: {c['failed']}; {c['cycles'] - c['lost']} of {c['cycles']} cycles in the file, "
                     f"{c['lost']} lost; " + text)
         return text
+
+    @property
+    def live_url(self) -> str | None:
+        """ws://HOST:PORT of the live view the logger serves (log.live_port), None if it serves none."""
+        port = int(self._hdr[LIVE_PORT]) if self._shm is not None else 0
+        return f"ws://{self.settings.live_host}:{port}" if port else None
 
     @property
     def logger_pid(self) -> int | None:

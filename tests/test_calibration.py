@@ -176,7 +176,9 @@ def test_run_with_calibration_tracks_and_a_power_cycle_invalidates_it(tmp_path, 
     patient = tmp_path / "profile.yaml"
     patient.write_text(source.read_text().replace("master_consumer_ms: 60", "master_consumer_ms: 500")
                        .replace(f"eds: {config.profile.eds}", f"eds: {source.parent / config.profile.eds}"))
-    config = config.replace(safety=dataclasses.replace(config.safety, tpdo_missing_cycles=100),
+    # (TPDO loss at the config's bound in time, 20 ms: docs/config.md)
+    config = config.replace(safety=dataclasses.replace(config.safety,
+                                                       tpdo_missing_cycles=round(0.020 * config.loop.rate_hz)),
                             profile=load_profile(patient))
     d = drives(config)
     cal = calibrate_on(config)

@@ -146,9 +146,18 @@ def test_malformed_frames_are_counted_and_ignored(daemon_on_sim):
 
 
 # --- the daemon as a real process ----------------------------------------------------------
-def _start(*args):
+def _start(*args, realtime: bool = False):
     return subprocess.Popen([sys.executable, "-m", "fivebar_rt.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_fifo if realtime else None)
+
+
+def _fifo():
+    """A stand-in for hardware (the simulated drives' process, its bus bridge) gets SCHED_FIFO where
+    permitted: a real drive is not starved by the PC's other processes, and the test is not about that."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
+    except OSError:
+        pass
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -224,16 +233,16 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
         tmp_path, ("rate_hz: 1000.0", "rate_hz: 200.0"), ("overrun_streak: 5", "overrun_streak: 10000"),
         (f"drive_profile: {CONFIG_DIR.parent / 'drivers'}/delta_asda/profile.yaml", f"drive_profile: {profile}"),
         # the bridge adds ms-long stalls on a loaded 2-core machine; loss detection is tested above
-        ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 20"),
+        ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 4"),   # the bound in time, 20 ms at 200 Hz
         ("socket: /run/fivebar_rt/control.sock", "socket: null"),
         ("calibration_file: /var/lib/fivebar_rt/calibration.yaml", f"calibration_file: {tmp_path / 'calibration.yaml'}"))
     server = subprocess.Popen([sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel",
                                f"daemon{port}", "--host", "127.0.0.1", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_fifo)
     drives = None
     try:
         wait_port(port, 10.0)
-        drives = _start("simdrive", "--config", str(config), "--bus", bus)
+        drives = _start("simdrive", "--config", str(config), "--bus", bus, realtime=True)
         started = drives.stderr.readline()          # its start line: serving (bounded by the process's life)
         assert "SIGINT/SIGTERM to stop" in started, started + drives.stderr.read()
         # A real bus and incremental encoders: no enable without a calibration (nothing moves) ...

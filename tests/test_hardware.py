@@ -215,7 +215,7 @@ def test_replay_rerun_of_a_run_through_the_fake_switches_to_the_path_where_the_d
         assert daemon.run().exit_code == 0
     logged = load_log([path])
     phase = phase_of(logged["flags"])
-    switch = daemon.seq.track_start_cycle - daemon.seq.motion_start_cycle
+    switch = daemon.seq.track_start_cycle          # the log's cycle 0 is the first SYNC (enable cycles logged)
     assert int((phase == int(Phase.TRACK)).argmax()) == switch > 100        # logged: the daemon's switch
     result = rerun(logged, run_config(logged))
     assert result.first_difference(logged) is None and result.max_difference(logged) <= 1e-12

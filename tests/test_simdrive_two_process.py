@@ -34,12 +34,21 @@ sys.exit(simdrive.main(sys.argv[1:]))
 RATE_HZ = 100.0
 
 
+def _fifo():
+    """The drives' process and its bus bridge stand in for hardware: SCHED_FIFO where permitted, so the
+    PC's other load does not starve them (a real drive is not starved by it either)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
+    except OSError:
+        pass
+
+
 @pytest.fixture
 def bridge():
     port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel",
                                f"twoproc{port}", "--host", "127.0.0.1", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_fifo)
     try:
         wait_port(port, 10.0)
         yield f"ws://127.0.0.1:{port}/"
@@ -62,7 +71,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
     }))
     child = subprocess.Popen([sys.executable, "-c", CHILD, "--config", str(config), "--bus", f"remote:{bridge}"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+                             env={**os.environ, "PYTHONPATH": str(REPO_ROOT)}, preexec_fn=_fifo)
     profile = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
     axes = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))
     bus = None

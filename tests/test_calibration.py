@@ -10,6 +10,7 @@ At 200 Hz, so the drives' thread answers within the TPDO deadline.
 from __future__ import annotations
 
 import dataclasses
+import os
 import math
 import signal
 import subprocess
@@ -67,6 +68,10 @@ class DrivesOnTheBus:
         # (with the wall clock their heartbeat consumer would fault them before the daemon's checks ran).
         self.set = SimDriveSet(self.bus, config.profile, config.profile.eds_path, axes, self.plant, clock="sync")
         self.set.start_thread()
+        try:   # they stand in for hardware, which the PC's other load does not starve: SCHED_FIFO where permitted
+            os.sched_setscheduler(self.set.thread_id, os.SCHED_FIFO, os.sched_param(40))
+        except OSError:
+            pass
 
     def close(self):
         self.set.close()

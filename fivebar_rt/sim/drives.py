@@ -221,6 +221,11 @@ class SimDriveSet:
         self._thread = threading.Thread(target=self.serve_forever, args=(self._stop,), name="simdrives", daemon=True)
         self._thread.start()
 
+    @property
+    def thread_id(self) -> int | None:
+        """The serving thread's kernel id (for its scheduling policy), None while the caller polls them."""
+        return None if self._thread is None else self._thread.native_id
+
     def stop_thread(self, timeout_s: float = 2.0) -> None:
         t, self._thread = self._thread, None
         if t is not None:

@@ -485,19 +485,29 @@ def test_estop_zeroes_torque_from_the_next_cycle_and_exits_14(tmp_path, short_di
     assert len(after) <= 100 + 1                                       # safety.stop_timeout_cycles
 
 
-def test_stop_during_set_up_does_not_enable(tmp_path, short_dir, daemon_process):
-    """A request that arrives while the drives boot is answered (by a thread: no loop yet) and honoured."""
+def test_stop_during_set_up_does_not_enable(tmp_path, short_dir):
+    """A request that arrives while the drives boot is answered (by a thread: no loop yet) and honoured.
+    Drives that never answer keep the daemon in its boot (8 s) whatever the host's speed: no race."""
     sock = short_dir / "c.sock"
-    daemon = daemon_process(write_config(tmp_path, sock), "--duration", "30")
-    daemon.wait_for("operator socket")
-    reply = request(str(sock), "estop", 2.0)
-    assert reply["ok"] and reply["accepted"] == "estop"
-    code, out = daemon.finish()
-    if "during set-up" not in out:      # a slow start-up may have enabled first: then the loop took it
-        assert code == 14 and "ESTOP" in out
-        return
-    assert code == 14 and "drives not enabled" in out
-    assert not any("enabling drives" in line for line in daemon.lines)
+    config = daemon_config_copy(
+        tmp_path, ("socket: /run/fivebar_rt/control.sock", f"socket: {sock}"),
+        ("boot_timeout_s: 3.0", "boot_timeout_s: 8.0"),
+        ("calibration_file: /var/lib/fivebar_rt/calibration.yaml", f"calibration_file: {tmp_path / 'cal.yaml'}"))
+    proc = subprocess.Popen([sys.executable, "-m", "fivebar_rt.cli", "run", "--config", str(config),
+                             "--bus", f"virtual:silent-{os.getpid()}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_for_state(str(sock), "setup")["state"] == "setup"
+        reply = request(str(sock), "estop", 5.0)
+        assert reply["ok"] and reply["accepted"] == "estop" and reply["cycle"] is None
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == FaultClass.ESTOP == 14, out + err
+    assert "estop during set-up" in out + err and "drives not enabled" in out + err
+    assert "enabling drives" not in err and "Traceback" not in err
 
 
 def test_daemon_pets_systemd_and_reports_its_state(tmp_path, short_dir, daemon_process):

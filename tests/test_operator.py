@@ -790,6 +790,17 @@ def test_the_fallback_folder_is_private_and_a_foreign_one_refused(short_dir, mon
         ControlServer(str(open_dir / "c.sock"))
 
 
+def test_a_socket_straight_in_a_shared_folder_is_refused_and_the_folder_left_alone(short_dir):
+    """`--socket /tmp/x.sock` as root: /tmp is root's, but sticky and world-writable. Tightening "our" folder
+    once turned this machine's /tmp into 0750 root:root; such a folder is refused and never touched."""
+    shared = short_dir / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o1777)                                           # as /tmp
+    with pytest.raises(OperatorSocketError, match=r"is a shared folder \(mode 1777\): give the socket a folder"):
+        ControlServer(str(shared / "c.sock"))
+    assert stat.S_IMODE(os.stat(shared).st_mode) == 0o1777 and not (shared / "c.sock").exists()
+
+
 # --- a reader that goes away ----------------------------------------------------------------
 def test_follow_into_a_closed_pipe_ends_quietly(short_dir):
     """`status --json --follow | head -1` (issue 9 §4): exit 0, nothing on stderr."""

@@ -403,6 +403,10 @@ def _safe_folder(path: str, parent: str, dir_mode: int) -> None:
     if st.st_uid != me and (private or st.st_uid != 0):
         raise OperatorSocketError(f"control socket {path}: {parent} belongs to uid {st.st_uid}, not to this user "
                                   f"(uid {me}){'' if private else ' or root'}; remove it")
+    if st.st_mode & (stat.S_ISVTX | 0o002):   # a shared folder (/tmp, /dev/shm): never ours to tighten
+        raise OperatorSocketError(f"control socket {path}: {parent} is a shared folder "
+                                  f"(mode {stat.S_IMODE(st.st_mode):04o}): give the socket a folder of its own, "
+                                  f"e.g. {os.path.join(parent, 'fivebar_rt', os.path.basename(path))}")
     if st.st_mode & 0o022 or (private and st.st_mode & 0o077):
         if st.st_uid != me:
             raise OperatorSocketError(f"control socket {path}: {parent} is writable by others "

@@ -565,7 +565,9 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
         before = start - 1 if start else 0
         approach = approach_path(robot, path, config.approach_speed_mps, th2[before], th5[before])
         logged_start = (float(log["x_ref"][start]), float(log["y_ref"][start]))
-        if tuple(approach.config.start_m) != logged_start and all(map(math.isfinite, logged_start)):
+        stored = log["x_ref"].dtype.type   # format 2 stores references as float32: compare at that precision
+        if tuple(float(stored(v)) for v in approach.config.start_m) != logged_start \
+                and all(map(math.isfinite, logged_start)):
             # the first approach reference is exactly the start point the daemon planned from
             approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
             notes.append(f"approach start taken from the logged reference of cycle {int(cycle[start])} (the "

@@ -32,16 +32,19 @@ def test_fields_in_the_agreed_order_and_types():
     kinds = dict(CYCLE_FIELDS)
     assert kinds["cycle"] == "uint64" and kinds["flags"] == "uint32"
     assert kinds["statusword2"] == kinds["statusword5"] == "uint16"
-    assert all(kinds[n] == "float64" for n in BRIEF_ORDER if n not in ("cycle", "flags", "statusword2", "statusword5"))
+    # format 2: float64 where `replay --rerun` needs the bits, float32 where it holds the source's resolution
+    assert [n for n in BRIEF_ORDER if kinds[n] == "float64"] == ["t", "th2", "th5", "tau2", "tau5"]
+    assert all(kinds[n] == "float32" for n in BRIEF_ORDER
+               if n not in ("cycle", "flags", "statusword2", "statusword5", "t", "th2", "th5", "tau2", "tau5"))
     assert all(n == n.lower() for n in BRIEF_ORDER)
 
 
 def test_layout_is_naturally_aligned_after_the_cdr_header():
     _, offsets, size = cdr_layout(CYCLE_FIELDS)
     for (name, kind), off in zip(CYCLE_FIELDS, offsets):
-        width = struct.calcsize("<" + {"uint64": "Q", "float64": "d", "uint16": "H", "uint32": "I"}[kind])
+        width = struct.calcsize("<" + {"uint64": "Q", "float64": "d", "float32": "f", "uint16": "H", "uint32": "I"}[kind])
         assert (off - 4) % width == 0, name
-    assert size == CYCLE_SIZE == 240
+    assert size == CYCLE_SIZE == 148   # 240 in format 1 (every float a float64)
 
 
 def test_schema_text_parses_back_to_the_fields():
@@ -61,13 +64,10 @@ def test_flag_bits_are_distinct_and_phase_has_two_bits():
 
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
-cycle_values = st.tuples(
-    st.integers(0, 2**64 - 1),
-    *[floats] * 23,
-    st.integers(0, 2**16 - 1), st.integers(0, 2**16 - 1),
-    *[floats] * 4,
-    st.integers(0, 2**32 - 1),
-)
+floats32 = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_STRATEGY = {"uint64": st.integers(0, 2**64 - 1), "uint16": st.integers(0, 2**16 - 1),
+             "uint32": st.integers(0, 2**32 - 1), "float64": floats, "float32": floats32}
+cycle_values = st.tuples(*[_STRATEGY[kind] for _, kind in CYCLE_FIELDS])
 
 
 def _bits(x):
@@ -105,3 +105,15 @@ def test_unpack_rejects_wrong_size():
     with pytest.raises(ValueError):
         unpack_cycle(b"\x00\x01\x00\x00" + bytes(10))
     assert math.isnan(unpack_cycle(pack_cycle([0] + [math.nan] * 23 + [0, 0] + [0.0] * 4 + [0]))[5])
+
+
+def test_a_value_beyond_float32_is_stored_as_inf_not_a_crash():
+    """A diverging estimate (finite, > 3.4e38) in a float32 field: struct would raise; stored as ±inf."""
+    values = [7, 0.5] + [1e39] * 22 + [1, 2] + [-1e300] * 4 + [3]
+    got = unpack_cycle(pack_cycle(values))
+    kinds = [k for _, k in CYCLE_FIELDS]
+    for value, back, kind in zip(values, got, kinds):
+        if kind == "float32":
+            assert back == math.copysign(math.inf, value)
+        else:
+            assert back == value   # float64 keeps 1e39 as it is

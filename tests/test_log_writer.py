@@ -31,6 +31,7 @@ def make_rows(n, seed=0, start=0):
     rng = np.random.default_rng(seed)
     rows = []
     specials = [math.nan, math.inf, -math.inf, -0.0, 5e-324, 1.7976931348623157e308]
+    specials32 = [math.nan, math.inf, -math.inf, -0.0, float(np.float32(1e-45)), float(np.finfo(np.float32).max)]
     for i in range(start, start + n):
         row = []
         for name, kind in CYCLE_FIELDS:
@@ -41,6 +42,10 @@ def make_rows(n, seed=0, start=0):
             elif kind == "float64":
                 r = rng.random()
                 row.append(specials[int(rng.integers(len(specials)))] if r < 0.02 else float(rng.normal(0, 10)))
+            elif kind == "float32":   # values a float32 holds: they must come back bit for bit
+                r = rng.random()
+                row.append(specials32[int(rng.integers(len(specials32)))] if r < 0.02
+                           else float(np.float32(rng.normal(0, 10))))
             elif kind == "uint16":
                 row.append(int(rng.integers(0, 2**16)))
             else:
@@ -53,9 +58,10 @@ def assert_rows_equal(cycles, rows):
     assert len(cycles) == len(rows)
     for j, name in enumerate(NAMES):
         col = [r[j] for r in rows]
-        if KINDS[name] == "float64":
-            want = np.array(col, dtype="<f8").view("<u8")
-            got = np.ascontiguousarray(cycles[name]).view("<u8")
+        if KINDS[name] in ("float64", "float32"):
+            code = {"float64": ("<f8", "<u8"), "float32": ("<f4", "<u4")}[KINDS[name]]
+            want = np.array(col, dtype=code[0]).view(code[1])
+            got = np.ascontiguousarray(cycles[name]).view(code[1])
         else:
             want = np.array(col, dtype=np.uint64)
             got = cycles[name].astype(np.uint64)
@@ -127,7 +133,7 @@ def test_file_reads_with_the_mcap_library_and_ros2_decoder(tmp_path):
     assert len(got) == len(rows)
     for g, r in zip(got, rows):
         for (name, kind), a, b in zip(CYCLE_FIELDS, g, r):
-            assert (np.float64(a).tobytes() == np.float64(b).tobytes()) if kind == "float64" else a == b, name
+            assert (np.float64(a).tobytes() == np.float64(b).tobytes()) if kind.startswith("float") else a == b, name
     assert b"fsmc" in attachments["config.yaml"]
     assert metadata["fivebar_rt"]["rate_hz"] == "1000.0"
 

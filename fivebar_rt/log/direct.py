@@ -6,7 +6,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .record import CDR_HEADER, CYCLE_STRUCT
+from .record import CDR_HEADER, CYCLE_STRUCT, saturated
 from .sink import LogError, McapSink, checked_settings, config_yaml
 
 
@@ -19,11 +19,11 @@ class DirectLogWriter:
 
     def __init__(self, path, config: Mapping | Any, metadata: Mapping[str, str], rate_hz: float,
                  flush_interval_s: float = 1.0, rotate_mb: float | None = None,
-                 rotate_s: float | None = None, capacity: int = 16384, *,
+                 rotate_s: float | None = None, capacity: int = 16384, *, keep_mb: float | None = None,
                  compression: str = "zstd", chunk_kib: int = 1024, fsync: bool = False,
                  scene_hz: float = 20.0, linkage=None, overwrite: bool = False, **_ignored):
         self.settings = checked_settings("DirectLogWriter", rate_hz, flush_interval_s=flush_interval_s,
-                                          rotate_mb=rotate_mb, rotate_s=rotate_s, capacity=capacity,
+                                          rotate_mb=rotate_mb, rotate_s=rotate_s, keep_mb=keep_mb, capacity=capacity,
                                           compression=compression, chunk_kib=chunk_kib, fsync=fsync,
                                           scene_hz=scene_hz)
         self.path = Path(path)
@@ -56,7 +56,11 @@ class DirectLogWriter:
 
     def write_cycle(self, values: Sequence, block: bool = True) -> bool:
         self._check()
-        self._sink.cycle(self._pack(CDR_HEADER, *values), int(values[0]), float(values[1]))
+        try:
+            data = self._pack(CDR_HEADER, *values)
+        except OverflowError:   # a finite value beyond a float32 field's range
+            data = self._pack(CDR_HEADER, *saturated(values))
+        self._sink.cycle(data, int(values[0]), float(values[1]))
         self._sink.maybe_flush(time.monotonic())
         return True
 

@@ -15,6 +15,7 @@ problem.
 """
 from __future__ import annotations
 
+import glob
 import mmap
 import os
 import struct
@@ -604,10 +605,20 @@ def _t_span(t: np.ndarray) -> tuple[float | None, float | None]:
 
 
 def log_parts(path: str | os.PathLike) -> list[Path]:
-    """The files of a rotated run, in order: run.mcap, run.001.mcap, ..."""
+    """The files of a rotated run, in order: run.mcap, run.001.mcap, ... When log.keep_mb deleted
+    the oldest parts, the run starts at the first part still there."""
     path = Path(path)
-    parts = [path] if path.exists() else []
-    k = 1
+    k = 0
+    if not path.exists():
+        suffix = path.suffix
+        stem = path.name[: len(path.name) - len(suffix)]
+        found = [int(p.name[len(stem) + 1:len(p.name) - len(suffix)])
+                 for p in path.parent.glob(f"{glob.escape(stem)}.[0-9][0-9][0-9]*{glob.escape(suffix)}")
+                 if p.name[len(stem) + 1:len(p.name) - len(suffix)].isdigit()]
+        if not found:
+            return []
+        k = min(found)
+    parts = []
     while part_path(path, k).exists():
         parts.append(part_path(path, k))
         k += 1

@@ -13,6 +13,7 @@ Everything here is pure data and pure functions: no I/O.
 from __future__ import annotations
 
 import enum
+import math
 import re
 import struct
 from typing import Iterable, Sequence
@@ -21,7 +22,7 @@ CYCLE_TOPIC = "/fivebar/cycle"
 EVENT_TOPIC = "/fivebar/event"
 CYCLE_SCHEMA_NAME = "fivebar_rt/msg/Cycle"
 EVENT_SCHEMA_NAME = "fivebar_rt/msg/Event"
-FORMAT = "fivebar_rt.log/1"  # bumped when the meaning of a field changes
+FORMAT = "fivebar_rt.log/2"  # bumped when the meaning or the type of a field changes
 
 #: CDR encapsulation header: representation id CDR_LE (0x0001), options 0.
 CDR_HEADER = b"\x00\x01\x00\x00"
@@ -32,32 +33,32 @@ _CYCLE = (
     ("t", "float64", "s from the path's start (< 0 in the approach); NaN while the drives are enabling"),
     ("th2", "float64", "rad, measured motor angle axis 2"),
     ("th5", "float64", "rad, measured motor angle axis 5"),
-    ("w2", "float64", "rad/s, estimated speed axis 2"),
-    ("w5", "float64", "rad/s, estimated speed axis 5"),
-    ("th2_ref", "float64", "rad, joint reference axis 2"),
-    ("th5_ref", "float64", "rad, joint reference axis 5"),
-    ("w2_ref", "float64", "rad/s, reference speed axis 2"),
-    ("w5_ref", "float64", "rad/s, reference speed axis 5"),
-    ("a2_ref", "float64", "rad/s^2, reference acceleration axis 2"),
-    ("a5_ref", "float64", "rad/s^2, reference acceleration axis 5"),
-    ("x", "float64", "m, end-effector x from forward kinematics"),
-    ("y", "float64", "m, end-effector y from forward kinematics"),
-    ("x_ref", "float64", "m, end-effector reference x"),
-    ("y_ref", "float64", "m, end-effector reference y"),
+    ("w2", "float32", "rad/s, estimated speed axis 2"),
+    ("w5", "float32", "rad/s, estimated speed axis 5"),
+    ("th2_ref", "float32", "rad, joint reference axis 2"),
+    ("th5_ref", "float32", "rad, joint reference axis 5"),
+    ("w2_ref", "float32", "rad/s, reference speed axis 2"),
+    ("w5_ref", "float32", "rad/s, reference speed axis 5"),
+    ("a2_ref", "float32", "rad/s^2, reference acceleration axis 2"),
+    ("a5_ref", "float32", "rad/s^2, reference acceleration axis 5"),
+    ("x", "float32", "m, end-effector x from forward kinematics"),
+    ("y", "float32", "m, end-effector y from forward kinematics"),
+    ("x_ref", "float32", "m, end-effector reference x"),
+    ("y_ref", "float32", "m, end-effector reference y"),
     ("tau2", "float64", "N.m, commanded torque axis 2"),
     ("tau5", "float64", "N.m, commanded torque axis 5"),
-    ("tau2_actual", "float64", "N.m, drive-reported torque axis 2 (NaN if not available)"),
-    ("tau5_actual", "float64", "N.m, drive-reported torque axis 5 (NaN if not available)"),
-    ("s2", "float64", "rad/s, sliding variable axis 2 (NaN without one)"),
-    ("s5", "float64", "rad/s, sliding variable axis 5 (NaN without one)"),
-    ("sdot2", "float64", "rad/s^2, filtered sliding-variable rate axis 2 (NaN without one)"),
-    ("sdot5", "float64", "rad/s^2, filtered sliding-variable rate axis 5 (NaN without one)"),
+    ("tau2_actual", "float32", "N.m, drive-reported torque axis 2 (NaN if not available)"),
+    ("tau5_actual", "float32", "N.m, drive-reported torque axis 5 (NaN if not available)"),
+    ("s2", "float32", "rad/s, sliding variable axis 2 (NaN without one)"),
+    ("s5", "float32", "rad/s, sliding variable axis 5 (NaN without one)"),
+    ("sdot2", "float32", "rad/s^2, filtered sliding-variable rate axis 2 (NaN without one)"),
+    ("sdot5", "float32", "rad/s^2, filtered sliding-variable rate axis 5 (NaN without one)"),
     ("statusword2", "uint16", "CiA 402 statusword 0x6041 axis 2"),
     ("statusword5", "uint16", "CiA 402 statusword 0x6041 axis 5"),
-    ("wake_late_us", "float64", "us, wake-up after the cycle deadline"),
-    ("wait_us", "float64", "us, waiting for the TPDOs"),
-    ("compute_us", "float64", "us, estimate + reference + control + guard"),
-    ("cycle_us", "float64", "us, period measured from the previous wake-up"),
+    ("wake_late_us", "float32", "us, wake-up after the cycle deadline"),
+    ("wait_us", "float32", "us, waiting for the TPDOs"),
+    ("compute_us", "float32", "us, estimate + reference + control + guard"),
+    ("cycle_us", "float32", "us, period measured from the previous wake-up"),
     ("flags", "uint32", "bit field, see Flag"),
 )
 
@@ -175,9 +176,27 @@ def numpy_dtype(fields: Sequence[tuple[str, str]]):
     })
 
 
+_FLOAT32 = tuple(i for i, (_, kind) in enumerate(CYCLE_FIELDS) if kind == "float32")
+_FLOAT32_MAX = 3.4028234663852886e38
+
+
+def saturated(values: Sequence) -> list:
+    """`values` with each finite value beyond a float32 field's range as ±inf (struct refuses to
+    pack it). Only on the rare path where packing raised OverflowError."""
+    out = list(values)
+    for i in _FLOAT32:
+        v = out[i]
+        if abs(v) > _FLOAT32_MAX:
+            out[i] = math.copysign(math.inf, v)
+    return out
+
+
 def pack_cycle(values: Sequence) -> bytes:
     """One cycle record as bytes (offline helper; the hot path uses pack_into)."""
-    return CYCLE_STRUCT.pack(CDR_HEADER, *values)
+    try:
+        return CYCLE_STRUCT.pack(CDR_HEADER, *values)
+    except OverflowError:
+        return CYCLE_STRUCT.pack(CDR_HEADER, *saturated(values))
 
 
 def unpack_cycle(data) -> tuple:

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from ..config import ConfigError, Range, checked, from_mapping, positive
+from ..config import ConfigError, Invalid, Range, checked, from_mapping, positive
 from .record import (
+    CYCLE_FIELDS,
     CYCLE_INDEX,
     CYCLE_OFFSETS,
     CYCLE_SCHEMA,
@@ -28,17 +29,19 @@ from .record import (
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
     FORMAT,
+    PRIMITIVES,
     encode_event,
 )
 from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
 
 def _field_reader(*names: str) -> struct.Struct:
-    """Unpacks the named float64 fields (in record order) from one CDR cycle record."""
+    """Unpacks the named fields (in record order) from one CDR cycle record."""
     fmt, at = "<", 0
     for name in names:
         offset = CYCLE_OFFSETS[CYCLE_INDEX[name]]
-        fmt += "x" * (offset - at) + "d"
-        at = offset + 8
+        code, size = PRIMITIVES[CYCLE_FIELDS[CYCLE_INDEX[name]][1]]
+        fmt += "x" * (offset - at) + code
+        at = offset + size
     return struct.Struct(fmt)
 
 
@@ -82,6 +85,9 @@ class LogSettings:
     flush_interval_s: float = checked(1.0, positive, "a positive interval (s)")
     rotate_mb: float | None = checked(None, _opt_positive, "a positive file size (MB, 1e6 bytes) or null")
     rotate_s: float | None = checked(None, _opt_positive, "a positive duration (s) or null")
+    # Past this total, the oldest finished parts of the run are deleted at each rotation (an `info` event each).
+    keep_mb: float | None = checked(None, Range(1.0, 1e9, "MB", nullable=True),
+                                    "the disk the run's finished parts may use (MB, 1e6 bytes)")
     capacity: int = checked(16384, lambda v: 16 <= v <= 1 << 18, "16..262144 records (the ring: 256 B each, locked)")
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_kib: int = checked(1024, lambda v: 16 <= v <= 1 << 16, "16..65536 KiB (held in memory until written)")
@@ -91,6 +97,14 @@ class LogSettings:
     live_port: int | None = checked(None, Range(0, 65535, nullable=True), "a TCP port (0: any free one)")
     live_host: str = "127.0.0.1"          # loopback unless configured otherwise: the view has no authentication
     live_hz: float = checked(50.0, Range(0.0, 1000.0, "Hz", low_open=True), "a rate of /fivebar/cycle messages")
+
+    def __post_init__(self):
+        if self.keep_mb is not None:
+            if self.rotate_mb is None and self.rotate_s is None:
+                raise Invalid("keep_mb", "needs rotate_mb or rotate_s: only finished parts are deleted")
+            if self.rotate_mb is not None and self.keep_mb < self.rotate_mb:
+                raise Invalid("keep_mb", f"at least rotate_mb ({self.rotate_mb:g} MB): else every part "
+                                         f"would be deleted as soon as it is finished, got {self.keep_mb:g}")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
@@ -181,6 +195,7 @@ class McapSink:
         self._next_flush = 0.0
         self._dirty = False
         self.live = None   # a log.live.LiveView the logger process attaches (log.live_port): gets every message too
+        self.deleted: list[Path] = []   # finished parts removed under log.keep_mb
 
     # -- files
     def open(self) -> None:
@@ -308,6 +323,8 @@ class McapSink:
         ):
             self._close_part("rotated", dropped)
             self._open_part()
+            if self.settings.keep_mb is not None:
+                self._trim(cycle, t)
         ns = self._log_time(t, cycle)
         self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
         self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
@@ -325,6 +342,35 @@ class McapSink:
         self._dirty = True
         if self._chunk_bytes > self.settings.chunk_kib * 1024:
             self._flush_chunk()
+
+    def _trim(self, cycle: int, t: float) -> None:
+        """Delete the oldest finished parts of this run while all its parts use more than keep_mb;
+        the part being written is never deleted. Each deletion is an `info` event in the new part."""
+        limit = self.settings.keep_mb * 1e6
+        finished = [p for p in self.paths[:-1] if p not in self.deleted]
+        sizes = {}
+        for p in finished:
+            try:
+                sizes[p] = p.stat().st_size
+            except FileNotFoundError:   # removed by someone else: it no longer uses the disk
+                self.deleted.append(p)
+        total = sum(sizes.values()) + self._file.tell()
+        for p in finished:
+            if total <= limit:
+                break
+            if p not in sizes:
+                continue
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:   # not ours to delete after all: say so, keep logging
+                self.event(cycle, t, "info", f"{p}: not deleted under log.keep_mb ({exc.strerror or exc})", 0)
+                continue
+            total -= sizes[p]
+            self.deleted.append(p)
+            self.event(cycle, t, "info", f"{p}: deleted, {sizes[p]} bytes (log.keep_mb = {self.settings.keep_mb:g} MB:"
+                       f" the run's parts use {total} bytes now)", sizes[p])
 
     def _flush_chunk(self) -> None:
         """Write the chunk in progress and hand it to the OS: from here on its cycles survive a kill."""

@@ -33,7 +33,7 @@ import weakref
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .record import CYCLE_STRUCT
+from .record import CYCLE_STRUCT, saturated
 from .ring import (
     CDR_TAG,
     CLOSED,
@@ -66,13 +66,13 @@ class LogWriter:
 
     def __init__(self, path, config: Mapping | Any, metadata: Mapping[str, str], rate_hz: float,
                  flush_interval_s: float = 1.0, rotate_mb: float | None = None,
-                 rotate_s: float | None = None, capacity: int = 16384, *,
+                 rotate_s: float | None = None, capacity: int = 16384, *, keep_mb: float | None = None,
                  compression: str = "zstd", chunk_kib: int = 1024, fsync: bool = False,
                  scene_hz: float = 20.0, live_port: int | None = None, live_host: str = "127.0.0.1",
                  live_hz: float = 50.0, linkage=None, overwrite: bool = False, cpu_affinity=None,
                  start_timeout_s: float = 20.0):
         self.settings = checked_settings("LogWriter", rate_hz, flush_interval_s=flush_interval_s,
-                                          rotate_mb=rotate_mb, rotate_s=rotate_s, capacity=capacity,
+                                          rotate_mb=rotate_mb, rotate_s=rotate_s, keep_mb=keep_mb, capacity=capacity,
                                           compression=compression, chunk_kib=chunk_kib, fsync=fsync,
                                           scene_hz=scene_hz, live_port=live_port, live_host=live_host,
                                           live_hz=live_hz)
@@ -191,7 +191,10 @@ class LogWriter:
             if not self._report_drops(values):
                 return self._drop_cycle()
             w = self._w
-        self._pack(self._buf, self._base + (w % self._cap) * SLOT, CDR_TAG, *values)
+        try:
+            self._pack(self._buf, self._base + (w % self._cap) * SLOT, CDR_TAG, *values)
+        except OverflowError:   # a finite value beyond a float32 field's range (a diverging estimate)
+            self._pack(self._buf, self._base + (w % self._cap) * SLOT, CDR_TAG, *saturated(values))
         w += 1
         self._w = w
         self._hdr[W] = w

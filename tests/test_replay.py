@@ -1,6 +1,7 @@
 """`fivebar-rt replay`: round trips from `simulate --log` and `run --sim --log`, exact re-runs,
 what-ifs, CSV, and bad input as one line (no traceback)."""
 import csv
+import dataclasses
 import math
 import re
 import subprocess
@@ -89,7 +90,8 @@ def test_simulate_log_holds_every_cycle_in_the_daemon_layout(sim):
     assert np.array_equal(log["cycle"], np.arange(n))
     for name in RECORDED:
         if name != "saturated":
-            assert np.array_equal(log[name], run.data[name], equal_nan=True), name
+            # at the stored precision: float32 fields hold the simulation's value rounded to float32
+            assert np.array_equal(log[name], np.asarray(run.data[name]).astype(log[name].dtype), equal_nan=True), name
     assert np.all(phase_of(log["flags"]) == int(Phase.TRACK))
     assert np.array_equal(log["flags"] & 3, run.data["saturated"].astype(int))
     assert np.all(np.isnan(log["tau2_actual"])) and np.all(np.isnan(log["wake_late_us"]))
@@ -108,10 +110,16 @@ def test_simulate_summary_equals_the_run(sim):
     assert s.cycles == len(run.data["t"]) and s.gaps == 0 and s.missing_cycles == 0
     err = task_error_m(run.data)
     assert abs(s.task_rms_m - math.sqrt(np.mean(err ** 2))) <= 1e-9
-    assert abs(s.task_max_m - err.max()) <= 1e-12
+    # x, y and the references are float32 in the file (format 2): 0.3 m to ±15 nm each, a thousandth
+    # of what one encoder count moves the tool (≈ 12 µm)
+    assert abs(s.task_max_m - err.max()) <= 5e-8
     assert abs(s.joint_rms_rad[0] - math.sqrt(np.mean((run.data["th2"] - run.data["th2_ref"]) ** 2))) <= 1e-9
     assert s.tau_peak_nm == (np.abs(run.data["tau2"]).max(), np.abs(run.data["tau5"]).max())
-    assert s.metrics == tracking_metrics(run.data)          # the same numbers `simulate` prints
+    # the same numbers `simulate` prints; the task-space ones (mm) from float32 x, y: within 50 nm,
+    # a 250th of what one encoder count (2^17/rev) moves the tool
+    want = tracking_metrics(run.data)
+    for name, value in dataclasses.asdict(s.metrics).items():
+        assert value == pytest.approx(getattr(want, name), rel=0, abs=5e-5 if name.endswith("_mm") else 0), name
     assert not s.timing                                     # the simulator has no timing fields
 
     code, out, err_text = run_cli("replay", cli_path)

@@ -305,7 +305,7 @@ def bench_encoding(args) -> dict:
 def _what_if(rows) -> dict:
     """MB/h of other layouts/levels, from the same rows framed as MCAP chunk
     records (+16 B/record of message index, as in the real file): for the
-    decision on the 200 MB/h target, not formats this package writes."""
+    decision on the size target (docs/log-benchmarks.md §1.1), not formats this package writes."""
     import struct
 
     import zstandard
@@ -328,15 +328,11 @@ def _what_if(rows) -> dict:
     spec = framed([CYCLE_STRUCT.pack(CDR_HEADER, *r) for r in rows])
     nan = math.nan
     ctc = framed([CYCLE_STRUCT.pack(CDR_HEADER, *r[:18], nan, nan, nan, nan, nan, nan, *r[24:]) for r in rows])
-    # float64 only where a re-run needs bits (t, angles, speeds, references, torques), float32 elsewhere
-    f32 = struct.Struct("<4sQ" + "d" * 13 + "f" * 10 + "HH" + "ffff" + "I")
-    f32c = framed([f32.pack(CDR_HEADER, *r[0:12], *r[16:18], *r[12:16], *r[18:24], *r[24:26], *r[26:30], r[30])
-                   for r in rows])
+    # format 1 (before fivebar_rt.log/2): every float a float64, 240 bytes
+    v1 = struct.Struct("<4sQ" + "d" * 23 + "HH4x" + "dddd" + "I")
     return {"as_written_zstd3": mb_h(spec, 3), "zstd9": mb_h(spec, 9), "zstd19": mb_h(spec, 19),
-            "no_sliding_or_drive_torque_zstd3": mb_h(ctc, 3), "float32_non_rerun_fields_zstd3": mb_h(f32c, 3),
-            "float32_and_no_sliding_zstd3": mb_h(framed([f32.pack(
-                CDR_HEADER, *r[0:12], *r[16:18], *r[12:16], nan, nan, nan, nan, nan, nan, *r[24:26], *r[26:30],
-                r[30]) for r in rows]), 3)}
+            "no_sliding_or_drive_torque_zstd3": mb_h(ctc, 3),
+            "format1_all_float64_zstd3": mb_h(framed([v1.pack(CDR_HEADER, *r) for r in rows]), 3)}
 
 
 def _write_json(path, rows, comp) -> list:

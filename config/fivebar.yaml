@@ -49,6 +49,7 @@ log:
   flush_interval_s: 1.0          # a crash loses at most this much
   rotate_mb: null                # start a new part (run.001.mcap, ...) past this size (MB); null: never
   rotate_s: null                 # ... or past this much logged time (s); null: never
+  keep_mb: null                  # at each rotation, delete the run's oldest finished parts past this (MB); null: keep all
   scene_hz: 20.0                 # /fivebar/scene (the linkage for Foxglove's 3D panel) rate; 0: none
   live_port: null                # the live view for Foxglove (ws://live_host:live_port; 0: any free port;
                                  # `run --live PORT`), served by the logger process; null: none

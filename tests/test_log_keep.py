@@ -34,6 +34,7 @@ def test_oldest_parts_deleted_past_keep_mb_with_an_event_each(tmp_path, writer):
         for row in rows:
             w.write_cycle(row, block=True)
     parts = log_parts(path)
+    assert w.paths == parts            # the writer lists the files still there
     first = 0 if parts[0] == path else int(parts[0].name.split(".")[1])
     assert first >= 3, f"only parts from {first} on should be left of ≈ 12"
     assert not path.exists() and all(not (tmp_path / f"run.{k:03d}.mcap").exists() for k in range(1, first))

@@ -75,7 +75,7 @@ class DirectLogWriter:
 
     @property
     def paths(self) -> list[Path]:
-        return list(self._sink.paths) or [self.path]
+        return [p for p in self._sink.paths if p not in self._sink.deleted] or [self.path]
 
     def healthy(self) -> bool:
         return self._started and not self._closed

@@ -28,6 +28,8 @@ FORMAT = "fivebar_rt.log/2"  # bumped when the meaning or the type of a field ch
 CDR_HEADER = b"\x00\x01\x00\x00"
 
 # (name, ros2msg primitive type, unit / meaning) -- the order IS the wire order.
+# float64 where `replay --rerun` needs the bits (t, th2, th5, tau2, tau5); float32 where it holds the
+# source's resolution (encoder counts, per-mille drive torque, ns timing): docs/log-format.md §2.1.
 _CYCLE = (
     ("cycle", "uint64", "cycle number, consecutive from 0 at the daemon's first SYNC (simulate: at t = 0)"),
     ("t", "float64", "s from the path's start (< 0 in the approach); NaN while the drives are enabling"),

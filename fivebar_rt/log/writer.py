@@ -268,8 +268,9 @@ class LogWriter:
 
     @property
     def paths(self) -> list[Path]:
-        """Files of this run so far (more than one after rotation)."""
-        return [part_path(self.path, k) for k in range(self._last_part() + 1)]
+        """Files of this run so far (more than one after rotation; without those log.keep_mb deleted)."""
+        last = self._last_part()
+        return [part_path(self.path, k) for k in range(last + 1) if k == last or part_path(self.path, k).exists()]
 
     def _last_part(self) -> int:
         return int(self._hdr[PART]) if self._shm is not None else self._part

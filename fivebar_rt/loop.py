@@ -56,6 +56,9 @@ _SAT2, _SAT5, _MISS2, _MISS5 = (int(f) for f in (Flag.SATURATED_2, Flag.SATURATE
 _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag.OVERRUN_SLOW_CYCLE,
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
+# Phase members as module globals: `Phase.TRACK` on Python 3.11 is an EnumType attribute lookup of
+# ≈ 0.4–0.8 µs (more with cold caches), three of them in every cycle's compute span.
+_NONE, _APPROACH, _TRACK = Phase.NONE, Phase.APPROACH, Phase.TRACK
 LOG_CHECK_S = 0.1                  # the logger's liveness is looked at this often (death noticed within 1 s)
 
 
@@ -180,7 +183,7 @@ class Daemon:
         tau2 = tau5 = 0.0
         phase = seq.phase
         flags = _PHASE_BITS[phase]
-        if phase == Phase.APPROACH or phase == Phase.TRACK:
+        if phase == _APPROACH or phase == _TRACK:
             t = seq.t(self.cycle)
             out = self.step.compute(t, th2, th5)                   # estimate, reference, control
             tau2, tau5 = out.tau2, out.tau5
@@ -193,11 +196,11 @@ class Daemon:
             if fault is not None:
                 self._on_fault(fault)
                 tau2 = tau5 = 0.0
-            elif phase == Phase.TRACK:
+            elif phase == _TRACK:
                 self._accumulate_error()
             saturated = self.step.saturated
             flags |= (_SAT2 if saturated & SATURATED_2 else 0) | (_SAT5 if saturated & SATURATED_5 else 0)
-        elif phase == Phase.NONE:
+        elif phase == _NONE:
             fault = self.guard.check_drives(hardware.health())
             if fault is not None:
                 self._on_fault(fault)

@@ -9,7 +9,8 @@ Cases, in one process, one after the other:
   3. the same with the simulated drives served by their own thread in this process
      (what docs/architecture.md §5 warns about: a thread holding the GIL delays the loop's wake);
   4. the baseline again (the VM's jitter drifts; the mean of 1 and 4 is the reference).
-Writes docs/loop-timing.md unless --no-write.
+Writes docs/loop-timing.md up to its "Where the compute span goes" section (bench_loop_cost.py's)
+unless --no-write.
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from fivebar_rt.loop import Daemon, simulated_drives
 from fivebar_rt.rt import apply_realtime, measure_wake_lateness
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "loop-timing.md"
+COST_SECTION = "## Where the compute span goes"   # benchmarks/bench_loop_cost.py writes it; kept as it is
 
 
 def daemon_case(config, seconds: float, drives_on_loop_thread: bool, log=None):
@@ -107,6 +109,8 @@ def main(argv=None):
         parts += part + [""]
         print("\n".join(part))
     if not args.no_write:
+        old = DOC.read_text() if DOC.exists() else ""
+        kept = old[old.find(COST_SECTION):] if COST_SECTION in old else ""   # bench_loop_cost.py's part
         DOC.write_text("\n".join([
             "# Loop timing at 1 kHz (simulated drives)", "",
             f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, kernel "
@@ -122,7 +126,8 @@ def main(argv=None):
             "queue, so 'wait' and the send inside 'compute' are mostly python-can's in-process transport "
             "(and the simulated drives' physics). 'total' also holds the two RPDO sends. "
             "Overruns are attributed by `rt.TimingStats`: a late wake when the cycle would have fitted "
-            "had it woken on time (the VM host pausing the vCPU, docs/architecture.md §5), else a slow cycle.", ""]))
+            "had it woken on time (the VM host pausing the vCPU, docs/architecture.md §5), else a slow cycle.", ""])
+                       + ("\n" + kept if kept else ""))
         print(f"wrote {DOC}")
 
 

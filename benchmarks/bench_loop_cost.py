@@ -223,7 +223,8 @@ def main(argv=None):
         daemon = daemon_case(config, 2 * args.seconds)
         inputs = daemon.inputs[:daemon.n]
         sleep = DeadlineClock(period)._sleep_until
-        cases = [(f"the same step alone, {how}", copy.deepcopy(daemon.at_track).compute, between)   # as it entered tracking
+        # each case its own copy of the step as it entered tracking
+        cases = [(f"the same step alone, {how}", copy.deepcopy(daemon.at_track).compute, between)
                  for how, between in (("back to back", None), ("after a 1 ms sleep", sleep),
                                       ("after a 1 ms busy-wait", spin_until),
                                       ("after a VM exit with no wait (clock_nanosleep to a past time)",
@@ -255,9 +256,9 @@ def main(argv=None):
             (f" --controller {args.controller}" if args.controller else "")
         DOC.write_text(before + "\n\n" + "\n".join([
             SECTION, "",
-            f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, load average "
-            f"{os.getloadavg()[0]:.1f} from other work), controller {config.controller}, "
-            f"{n} tracking cycles, with", "",
+            (f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, load average "
+             f"{os.getloadavg()[0]:.1f} from other work), controller {config.controller}, "
+             f"{n} tracking cycles, with"), "",
             f"    {command}", "",
             "Real-time settings: " + ("; ".join(warnings) if warnings else
                                       f"SCHED_FIFO {config.loop.rt_priority} on CPU {list(config.loop.cpus)}, "

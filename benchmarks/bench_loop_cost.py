@@ -61,8 +61,9 @@ def spin_until(deadline_ns: int) -> None:
 class TimedDaemon(Daemon):
     """The daemon with `_cycle` copied and a timestamp between each piece of the compute span.
 
-    Keep the copy in step with loop.Daemon._cycle from `read_ns` to `computed_ns`; after
-    `computed_ns` it is the loop's code as is."""
+    Keep the copy in step with loop.Daemon._cycle from `read_ns` to `computed_ns`. After
+    `computed_ns` it is the loop's code without the log hand-off (no log here), the twin's
+    time taken out of what TimingStats records."""
 
     def __init__(self, *args, samples: int, **kwargs):
         super().__init__(*args, **kwargs)

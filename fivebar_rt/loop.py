@@ -57,7 +57,7 @@ _LATE, _SLOW, _FAULT, _OVERFLOW = (int(f) for f in (Flag.OVERRUN_LATE_WAKE, Flag
                                                     Flag.FAULT, Flag.LOG_OVERFLOW))
 _PHASE_BITS = {phase: phase_flags(phase) for phase in Phase}
 # Phase members as module globals: `Phase.TRACK` on Python 3.11 is an EnumType attribute lookup of
-# ≈ 0.4–0.8 µs (more with cold caches), three of them in every cycle's compute span.
+# ≈ 0.8 µs hot (more cold), three of them in every compute span (docs/loop-timing.md).
 _NONE, _APPROACH, _TRACK = Phase.NONE, Phase.APPROACH, Phase.TRACK
 LOG_CHECK_S = 0.1                  # the logger's liveness is looked at this often (death noticed within 1 s)
 

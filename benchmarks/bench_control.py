@@ -34,7 +34,8 @@ from fivebar_rt.cycle import ControlStep
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.scenario import named_scenario
 from fivebar_rt.simulate import simulate
-from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
+from fivebar_rt.trajectory import Path as TaskPath
+from fivebar_rt.trajectory import joint_trajectory
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "performance.md"
 SIM_SECTION = "## Offline simulation speed"     # bench_sim.py's part of the page, kept as it is
@@ -105,7 +106,9 @@ def main(argv=None):
         step = ControlStep(robot, law, joint_trajectory(robot, path, scenario.dt_s), scenario.dt_s,
                            controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
 
-        def one(i, step=step, angles=angles, cycles=len(angles)):
+        cycles = len(angles)
+
+        def one(i, step=step, angles=angles, cycles=cycles):
             k = i % cycles
             if k == 0:
                 step.reset()

@@ -186,7 +186,7 @@ def main() -> int:
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     report = "\n\n".join([
-        f"Measured {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d} on {machine()}, with `{COMMAND}`.",
+        f"Measured {datetime.datetime.now(datetime.UTC):%Y-%m-%d} on {machine()}, with `{COMMAND}`.",
         "### Time per call\n\n" + timing_table(rng),
         "### Fast path: size and error against exact inference\n\n" + error_table(rng),
         "### Why this interpolation\n\n" + alternatives_table(),

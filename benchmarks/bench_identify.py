@@ -29,15 +29,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fivebar_rt import identify as ident                       # noqa: E402
-from fivebar_rt.config import CONFIG_DIR                        # noqa: E402
-from fivebar_rt.control.build import load_controllers           # noqa: E402
-from fivebar_rt.model import load_robot_config                  # noqa: E402
-from fivebar_rt.model import regressor as reg                   # noqa: E402
-from fivebar_rt.replay import tracking_metrics                  # noqa: E402
-from fivebar_rt.scenario import load_scenario, with_changes     # noqa: E402
-from fivebar_rt.sim.plant import PlantConfig                    # noqa: E402
-from fivebar_rt.simulate import simulate, write_log             # noqa: E402
+from fivebar_rt import identify as ident  # noqa: E402
+from fivebar_rt.config import CONFIG_DIR  # noqa: E402
+from fivebar_rt.control.build import load_controllers  # noqa: E402
+from fivebar_rt.model import load_robot_config  # noqa: E402
+from fivebar_rt.model import regressor as reg  # noqa: E402
+from fivebar_rt.replay import tracking_metrics  # noqa: E402
+from fivebar_rt.scenario import load_scenario, with_changes  # noqa: E402
+from fivebar_rt.sim.plant import PlantConfig  # noqa: E402
+from fivebar_rt.simulate import simulate, write_log  # noqa: E402
 
 ROBOT = load_robot_config(CONFIG_DIR / "robot.yaml")
 CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")

@@ -696,7 +696,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="also write the results to this file")
     args = p.parse_args(argv)
     header = {"command": " ".join([Path(sys.executable).name, *sys.argv]),
-              "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
               "host": socket.gethostname(), "cpus": os.cpu_count(), "machine": platform.platform(),
               "python": platform.python_version(), "cpu": _cpu_model()}
     results = {"header": header}

@@ -20,7 +20,6 @@ import os
 import platform
 from pathlib import Path
 
-
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master

@@ -122,7 +122,7 @@ def run_cli(args: list[str], repeat: int) -> list[float]:
     for _ in range(repeat):
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "fivebar_rt.cli", "replay", *args],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                              capture_output=True, text=True, cwd=ROOT)
         times.append(time.perf_counter() - t0)
         if proc.returncode != 0:
             raise SystemExit(f"replay {' '.join(args)} exited {proc.returncode}: {proc.stderr.strip()}\n{proc.stdout[-2000:]}")

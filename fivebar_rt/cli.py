@@ -107,8 +107,21 @@ def add_simulate(sub) -> None:
 # --- replay --------------------------------------------------------------------------------
 def cmd_replay(args) -> int:
     """Exit 0; 1 (EXIT_FAILED) when --rerun does not reproduce the logged torques; 2 for bad input."""
-    from .replay import (SUMMARY_FIELDS, load_log, plot_run, rerun, rerun_text, run_config, summarize,
-                         summary_text, tracking_data, tracking_mask, what_if_columns, what_if_table, write_csv)
+    from .replay import (
+        SUMMARY_FIELDS,
+        load_log,
+        plot_run,
+        rerun,
+        rerun_text,
+        run_config,
+        summarize,
+        summary_text,
+        tracking_data,
+        tracking_mask,
+        what_if_columns,
+        what_if_table,
+        write_csv,
+    )
 
     _need_plot(args)
     sets = [_parse_set(text) for text in args.set or ()]

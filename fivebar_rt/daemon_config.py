@@ -128,7 +128,7 @@ class DaemonConfig:
     robot_source: str = ""             # the files robot and controllers came from (for messages)
     controllers_source: str = ""
 
-    def replace(self, **changes) -> "DaemonConfig":
+    def replace(self, **changes) -> DaemonConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -257,7 +257,8 @@ def check_path(config: DaemonConfig) -> None:
     and all of the tabulated path (built before the loop).
     """
     from .model import FiveBar
-    from .trajectory import Path as TaskPath, check_workspace
+    from .trajectory import Path as TaskPath
+    from .trajectory import check_workspace
 
     path = config.trajectory.path
     span = path.period_s / path.speed + (0.0 if path.kind == "point-to-point" else path.ramp_s)

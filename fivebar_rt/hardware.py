@@ -16,7 +16,8 @@ This module imports nothing from the package: the loop and the fieldbus both sta
 from __future__ import annotations
 
 import enum
-from typing import Iterable, Protocol, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Protocol
 
 
 class Condition(enum.IntEnum):

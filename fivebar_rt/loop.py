@@ -29,11 +29,11 @@ import time
 from dataclasses import dataclass
 
 from . import __version__, console, notify
+from .commands import OperatorCommands, setup_handler
 from .control.build import build_controller
 from .control.fuzzy import FuzzySystem
 from .cycle import SATURATED_2, SATURATED_5, ControlStep
 from .daemon_config import DaemonConfig, check_daemon_config, check_path
-from .commands import OperatorCommands, setup_handler
 from .fieldbus import FieldbusError, Master, open_bus
 from .hardware import Hardware, Power
 from .log import CYCLE_FIELD_NAMES, Flag, LogError, LogWriter, Phase, phase_flags
@@ -44,6 +44,7 @@ from .rt import DeadlineClock, OwnSlowness, TimingStats, apply_realtime, cpu_lat
 from .safety import Fault, FaultClass, Guard
 from .sequence import PhaseSequencer
 from .trajectory import JointTrajectory, Path, TrajectoryError, approach_path, check_workspace, joint_trajectory
+
 # The order Daemon._record builds its tuple in; a record layout change must change both.
 _RECORD_ORDER = ("cycle", "t", "th2", "th5", "w2", "w5", "th2_ref", "th5_ref", "w2_ref", "w5_ref", "a2_ref",
                  "a5_ref", "x", "y", "x_ref", "y_ref", "tau2", "tau5", "tau2_actual", "tau5_actual", "s2", "s5",

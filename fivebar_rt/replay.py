@@ -17,9 +17,9 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -511,7 +511,8 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
     from .cycle import ControlStep
     from .model import FiveBar, KinematicsError
     from .sequence import PhaseSequencer
-    from .trajectory import JointTrajectory, Path as TaskPath, approach_path, joint_trajectory, point_to_point
+    from .trajectory import JointTrajectory, approach_path, joint_trajectory, point_to_point
+    from .trajectory import Path as TaskPath
 
     name = controller or config.controller
     overrides = dict(overrides or {})
@@ -750,9 +751,9 @@ def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | Non
     logged robot). Timing as the daemon: the torque of cycle k acts during cycle k+1."""
     from .control.build import build_controller, with_overrides
     from .cycle import ControlStep
-    from .loop import approach_path
     from .model import FiveBar, KinematicsError
-    from .trajectory import JointTrajectory, Path as TaskPath, joint_trajectory, point_to_point
+    from .trajectory import JointTrajectory, approach_path, joint_trajectory, point_to_point
+    from .trajectory import Path as TaskPath
 
     name = controller or config.controller
     overrides = dict(overrides or {})
@@ -784,14 +785,13 @@ def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | Non
         if all(map(math.isfinite, logged_start)):
             approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
         else:
-            approach = approach_path(model, path, SimpleNamespace(trajectory=SimpleNamespace(
-                approach_speed_mps=config.approach_speed_mps)), th2_0, th5_0)
+            approach = approach_path(model, path, config.approach_speed_mps, th2_0, th5_0)
         switch = math.ceil(approach.duration_s / period)
         step.reset(JointTrajectory(model, approach))
     rows = []
     th2, th5 = plant.encoder_angles()
     applied2 = applied5 = 0.0
-    compute, advance, state, ref = step.compute, plant.step_and_read, step.state, step.ref
+    compute, advance, ref = step.compute, plant.step_and_read, step.ref
     started = time.perf_counter()
     k = 0
     report_every = max(1, cycles // 100)

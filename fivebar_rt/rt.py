@@ -18,7 +18,7 @@ import resource
 import struct
 import time
 from array import array
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 

@@ -16,8 +16,7 @@ from typing import Literal
 
 from .config import Range, checked
 from .control.base import JointReference
-from .model import FiveBar, KinematicsError
-from .model import kinematics
+from .model import FiveBar, KinematicsError, kinematics
 
 PathKind = Literal["circle", "line", "lemniscate", "point-to-point", "excite"]
 

@@ -29,7 +29,7 @@ async def _collect(url: str, topics: set[str], until, timeout_s: float):
         while not until(got) and time.monotonic() < deadline:
             try:
                 frame = await asyncio.wait_for(ws.recv(), max(0.01, deadline - time.monotonic()))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
             if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                 _, sub, log_time = _HEADER.unpack_from(frame)

@@ -28,12 +28,19 @@ from fivebar_rt.fieldbus import AxisConfig, CiA402State, load_profile, open_bus
 from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
 from fivebar_rt.loop import run
 from fivebar_rt.model import FiveBar
-from fivebar_rt.ops.calibration import (Calibration, CalibrationError, calibrate, calibrated_axes, invalidate,
-                                        read_calibration, write_calibration)
+from fivebar_rt.ops.calibration import (
+    Calibration,
+    CalibrationError,
+    calibrate,
+    calibrated_axes,
+    invalidate,
+    read_calibration,
+    write_calibration,
+)
 from fivebar_rt.safety import FaultClass
 from fivebar_rt.sim.drives import SimDriveSet
-from fivebar_rt.sim.states import NMT_PRE_OPERATIONAL
 from fivebar_rt.sim.plant import Plant
+from fivebar_rt.sim.states import NMT_PRE_OPERATIONAL
 
 BASE = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
 TH2, TH5 = math.radians(100.0), math.radians(80.0)          # the reference posture

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 import yaml
+from support import daemon_config_copy
 
 from fivebar_rt.cli import build_parser
 from fivebar_rt.config import CONFIG_DIR, REPO_ROOT
 from fivebar_rt.safety import Fault
-from support import daemon_config_copy
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO_ROOT / "tests")}
 

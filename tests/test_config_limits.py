@@ -122,11 +122,12 @@ def test_overrides_are_checked_by_the_same_rules_as_the_file():
 
 def test_every_numeric_key_declares_its_range():
     """One place per key: the field's checked()/required() (docs/config.md lists them)."""
+    import typing
+
     from fivebar_rt.control.build import ControllersConfig
     from fivebar_rt.daemon_config import _DaemonFile
     from fivebar_rt.fieldbus.profile import DriveProfile
     from fivebar_rt.model import RobotConfig
-    import typing
 
     unchecked, seen = [], set()
     docs = (CONFIG_DIR.parent / "docs" / "config.md").read_text()

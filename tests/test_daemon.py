@@ -9,15 +9,15 @@ import time
 
 import numpy as np
 import pytest
+from support import daemon_config_copy, free_port, wait_port
 
+from fivebar_rt import report
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.fieldbus import Master
 from fivebar_rt.fieldbus.cia402 import STOPPED_STATES
-from fivebar_rt import report
 from fivebar_rt.loop import Daemon, Outcome, simulated_drives
 from fivebar_rt.safety import Fault, FaultClass
-from support import daemon_config_copy, free_port, wait_port
 
 CONFIG = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
 
@@ -160,7 +160,7 @@ def test_signal_stops_the_daemon_safely_with_exit_0(tmp_path, sig):
         _wait_for_status(sock, "track", timeout_s=60, tracked_s=0.3)   # its own tracked time, not ours
     except AssertionError:
         proc.kill()
-        raise AssertionError(proc.communicate(timeout=20))
+        raise AssertionError(proc.communicate(timeout=20)) from None
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err

@@ -7,9 +7,19 @@ from pathlib import Path
 import pytest
 import yaml
 
-from fivebar_rt.config import ConfigError, REPO_ROOT
-from fivebar_rt.fieldbus import (FieldbusError, PdoLayout, check_bus_config, cycle_budget, frame_bits, load_profile,
-                                 open_bus, override_bus, parse_bus_override, profile_budget)
+from fivebar_rt.config import REPO_ROOT, ConfigError
+from fivebar_rt.fieldbus import (
+    FieldbusError,
+    PdoLayout,
+    check_bus_config,
+    cycle_budget,
+    frame_bits,
+    load_profile,
+    open_bus,
+    override_bus,
+    parse_bus_override,
+    profile_budget,
+)
 
 PROFILE = REPO_ROOT / "drivers/delta_asda/profile.yaml"
 

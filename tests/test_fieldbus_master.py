@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, FieldbusError, Master, load_profile, open_bus
+from fivebar_rt.hardware import Power
 from fivebar_rt.sim.drives import SimDriveSet
 from fivebar_rt.sim.plant import StandInPlant
 

@@ -16,16 +16,15 @@ is bounded by a cycle count; deadlines are generous so a stalled host only makes
 import dataclasses
 import itertools
 import math
-import threading
 import time
 
 import can
 import canopen
 import pytest
 
-from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, Master, load_profile
+from fivebar_rt.hardware import Power
 from fivebar_rt.safety import Fault, Guard, SafetyConfig
 
 EDS = REPO_ROOT / "drivers/delta_asda/delta_asda.eds"

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from fivebar_rt.hardware import Power
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, Master, load_profile, open_bus
+from fivebar_rt.hardware import Power
 
 CHANNEL = "vcan0"
 

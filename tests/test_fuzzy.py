@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fivebar_rt.config import ConfigError, load_yaml
-from fivebar_rt.control.fuzzy import PAPER_CONFIG, FuzzySystem, FuzzySurface, paper_fuzzy
+from fivebar_rt.control.fuzzy import PAPER_CONFIG, FuzzySurface, FuzzySystem, paper_fuzzy
 
 # The paper's Table 2 (docs/fuzzy.md), typed in again here so the config is checked against it.
 LABELS = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")

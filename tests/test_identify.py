@@ -9,21 +9,20 @@ import pytest
 
 pytest.importorskip("scipy")
 
+from test_model import lagrangian_accelerations  # the finite-difference Lagrangian (positions only)
+
 from fivebar_rt import cli
 from fivebar_rt import identify as ident
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
 from fivebar_rt.control.build import build_controller, load_controllers
-from fivebar_rt.model import TABLE1, FiveBar, MotorFriction, RobotConfig, load_robot_config
-from fivebar_rt.model import kinematics
+from fivebar_rt.model import TABLE1, FiveBar, MotorFriction, RobotConfig, kinematics, load_robot_config
 from fivebar_rt.model import regressor as reg
 from fivebar_rt.replay import closed_loop, load_log, logged_closed_loop_metrics, run_config
 from fivebar_rt.scenario import load_scenario, with_changes
 from fivebar_rt.sim.plant import Plant, PlantConfig
 from fivebar_rt.simulate import simulate, write_log
 from fivebar_rt.trajectory import Path, check_workspace
-
-from test_model import lagrangian_accelerations   # the finite-difference Lagrangian (positions only)
 
 ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
 CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")

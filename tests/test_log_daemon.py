@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 
 from fivebar_rt.config import CONFIG_DIR
@@ -87,8 +86,8 @@ def logger_pid(daemon_pid, timeout=30):
 
 def mcap_cycles(path):
     """Cycle messages the stock mcap library reads from the start of the file (no summary needed)."""
-    from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
 
     n, channel = 0, None
     with open(path, "rb") as f:

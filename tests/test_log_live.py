@@ -2,14 +2,22 @@
 import threading
 
 import pytest
+from live_client import collect
 
 from fivebar_rt.log import Phase, phase_of
 from fivebar_rt.log.live import LiveView, LiveViewError
-from fivebar_rt.log.record import (CYCLE_FIELD_NAMES, CYCLE_SCHEMA, CYCLE_SCHEMA_NAME, CYCLE_TOPIC, EVENT_TOPIC,
-                                   decode_event, encode_event, pack_cycle, unpack_cycle)
+from fivebar_rt.log.record import (
+    CYCLE_FIELD_NAMES,
+    CYCLE_SCHEMA,
+    CYCLE_SCHEMA_NAME,
+    CYCLE_TOPIC,
+    EVENT_TOPIC,
+    decode_event,
+    encode_event,
+    pack_cycle,
+    unpack_cycle,
+)
 from fivebar_rt.log.scene import SCENE_TOPIC
-
-from live_client import collect
 
 pytest.importorskip("foxglove")
 
@@ -52,7 +60,7 @@ def test_a_client_gets_every_nth_cycle_and_every_event_with_the_files_schemas():
     numbers = [int(c[0]) for c in cycles]
     assert all(n % 20 == 0 for n in numbers) and numbers == sorted(numbers)   # decimated 1000 -> 50 Hz, in order
     assert all(c[1] == pytest.approx(c[0] * 1e-3) for c in cycles)
-    for (cycle, t, kind, text, _code), ns in events:
+    for (cycle, _t, kind, text, _code), ns in events:
         assert kind == "state" and text == f"at {cycle}" and ns == 10**9 + cycle * 10**6
 
 
@@ -72,7 +80,6 @@ def test_a_running_daemon_is_watched_live_with_the_files_messages(tmp_path):
     import signal
 
     from mcap.reader import make_reader
-
     from test_log_daemon import finish, start, test_config, wait_for_line
 
     path = tmp_path / "run.mcap"

@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from google.protobuf import json_format
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf import json_format
 from mcap.reader import make_reader
 
 from fivebar_rt.config import ConfigError

@@ -79,7 +79,7 @@ def test_unreachable_point_raises():
 
 def test_jacobian_matches_finite_differences_of_fk():
     eps = 1e-6
-    for x, y, th2, th5 in workspace_grid(8):
+    for _x, _y, th2, th5 in workspace_grid(8):
         jac = ROBOT.jacobian(th2, th5)
         for col, (d2, d5) in enumerate(((eps, 0), (0, eps))):
             xp, yp, _, _ = ROBOT.forward_kinematics(th2 + d2, th5 + d5)
@@ -141,8 +141,8 @@ def lagrangian_accelerations(robot, q, qdot, tau):
 
     h = 1e-3
     m = mass(q)
-    mdot = sum(five_point(lambda t: mass(q + t * e), h) * qd for e, qd in zip(np.eye(2), qdot))
-    dT_dq = np.array([five_point(lambda t: kinetic_energy_from_positions(robot, q + t * e, qdot), h)
+    mdot = sum(five_point(lambda t, e=e: mass(q + t * e), h) * qd for e, qd in zip(np.eye(2), qdot))
+    dT_dq = np.array([five_point(lambda t, e=e: kinetic_energy_from_positions(robot, q + t * e, qdot), h)
                       for e in np.eye(2)])
     return np.linalg.solve(m, tau - mdot @ qdot + dT_dq)
 
@@ -154,7 +154,7 @@ def test_dynamics_match_finite_difference_lagrangian(payload):
     # Away from singularities, where the finite differences' truncation error is small.
     points = workspace_grid(8, margin=0.4)
     assert len(points) > 20
-    for x, y, th2, th5 in points:
+    for _x, _y, th2, th5 in points:
         qdot = rng.uniform(-3, 3, 2)
         tau = rng.uniform(-2, 2, 2)
         expected = lagrangian_accelerations(robot, np.array([th2, th5]), qdot, tau)
@@ -175,8 +175,10 @@ def _rk4(robot, state, torque, dt):
     def deriv(s):
         a2, a5 = robot.forward_dynamics(s[0], s[1], s[2], s[3], *torque)
         return np.array([s[2], s[3], a2, a5])
-    k1 = deriv(state); k2 = deriv(state + dt / 2 * k1)
-    k3 = deriv(state + dt / 2 * k2); k4 = deriv(state + dt * k3)
+    k1 = deriv(state)
+    k2 = deriv(state + dt / 2 * k1)
+    k3 = deriv(state + dt / 2 * k2)
+    k4 = deriv(state + dt * k3)
     return state + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 

@@ -15,12 +15,12 @@ import time
 from pathlib import Path
 
 import pytest
+from support import daemon_config_copy
 
 from fivebar_rt.ops.client import OperatorError, request
 from fivebar_rt.ops.protocol import MAX_REQUEST_BYTES, RequestError, encode_reply, parse_request
 from fivebar_rt.ops.server import ControlServer, OperatorSocketError
 from fivebar_rt.safety import FaultClass
-from support import daemon_config_copy
 
 REPO = Path(__file__).resolve().parent.parent
 NOBODY = 65534
@@ -79,6 +79,7 @@ def test_replies_are_strict_json():
                                                       (1000, 5000, 1000)])
 def test_recent_timing_summary_equals_numpy_percentiles(capacity, recorded, window):
     import numpy as np
+
     from fivebar_rt.rt import METRICS, TimingStats, percentiles
 
     stats = TimingStats(0.001, capacity=capacity)
@@ -440,7 +441,7 @@ def test_follow_ends_cleanly_on_ctrl_c(tmp_path, short_dir, daemon_process):
     viewer = subprocess.Popen([sys.executable, "-m", "fivebar_rt.cli", "status", "--socket", str(sock), "--follow",
                                "--interval", "0.1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        shown = read_lines_until(viewer.stdout, lambda lines: sum(l.startswith("fivebar-rt ") for l in lines) >= 2,
+        shown = read_lines_until(viewer.stdout, lambda lines: sum(line.startswith("fivebar-rt ") for line in lines) >= 2,
                                  context=lambda: f"daemon exit {daemon.proc.poll()}: {daemon.lines[-4:]}")
         viewer.send_signal(signal.SIGINT)                              # after two refreshes were seen, not a time
         out, err = viewer.communicate(timeout=30)
@@ -448,7 +449,7 @@ def test_follow_ends_cleanly_on_ctrl_c(tmp_path, short_dir, daemon_process):
         if viewer.poll() is None:
             viewer.kill()
     assert viewer.returncode == 0, err
-    assert sum(l.startswith("fivebar-rt ") for l in shown) >= 2 and "Traceback" not in err
+    assert sum(line.startswith("fivebar-rt ") for line in shown) >= 2 and "Traceback" not in err
     assert daemon.proc.poll() is None                                  # the viewer's exit does not touch the daemon
     stop = cli("stop", "--socket", str(sock), "--wait", "--wait-timeout", "60")
     assert stop.returncode == 0, (stop.stderr, daemon.finish()[1], daemon.lines[-8:])
@@ -515,13 +516,13 @@ def test_daemon_pets_systemd_and_reports_its_state(tmp_path, short_dir, daemon_p
         while time.monotonic() < end and daemon.proc.poll() is None:
             try:
                 messages.append(listener.recv(4096).decode())
-            except socket.timeout:
+            except TimeoutError:
                 pass
         code, _ = daemon.finish()
         while True:
             try:
                 messages.append(listener.recv(4096).decode())
-            except (socket.timeout, BlockingIOError):
+            except (TimeoutError, BlockingIOError):
                 break
     finally:
         listener.close()

@@ -14,11 +14,20 @@ import yaml
 from fivebar_rt import cli
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import load_controllers
-from fivebar_rt.log import (CYCLE_FIELD_NAMES, CYCLE_INDEX, DirectLogWriter, Flag, LogError, Phase, phase_of,
-                            read_log)
+from fivebar_rt.log import CYCLE_FIELD_NAMES, CYCLE_INDEX, DirectLogWriter, Flag, LogError, Phase, phase_of, read_log
 from fivebar_rt.model import FiveBar, load_robot_config
-from fivebar_rt.replay import (EXACT_TOL_NM, SUMMARY_FIELDS, load_log, rerun, run_config, summarize, summary_text,
-                               task_error_m, tracking_metrics, what_if_columns)
+from fivebar_rt.replay import (
+    EXACT_TOL_NM,
+    SUMMARY_FIELDS,
+    load_log,
+    rerun,
+    run_config,
+    summarize,
+    summary_text,
+    task_error_m,
+    tracking_metrics,
+    what_if_columns,
+)
 from fivebar_rt.scenario import named_scenario
 from fivebar_rt.simulate import RECORDED, simulate, write_log
 

@@ -221,7 +221,7 @@ def test_in_process_drives_time_their_heartbeat_consumer_in_syncs():
         assert bench.drive.stats["heartbeat_timeouts"] == 0 and bench.drive.state != CiA402State.FAULT
         for n in range(1, 200):
             bench.send(0x080, [])
-            bench.wait_for(lambda: bench.sim.syncs == n)
+            bench.wait_for(lambda n=n: bench.sim.syncs == n)
             time.sleep(0.001)                                              # let its timers run
             if bench.drive.stats["heartbeat_timeouts"]:
                 break

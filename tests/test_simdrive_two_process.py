@@ -14,11 +14,11 @@ import time
 
 import pytest
 import yaml
-
-from fivebar_rt.hardware import Power
-from fivebar_rt.config import REPO_ROOT
 from support import free_port, wait_port
+
+from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, Master, load_profile, open_bus
+from fivebar_rt.hardware import Power
 
 pytest.importorskip("can_remote")
 

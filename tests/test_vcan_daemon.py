@@ -7,7 +7,6 @@ import sys
 import time
 
 import pytest
-
 from support import daemon_config_copy
 from test_fieldbus_socketcan import CHANNEL, _vcan_available
 

@@ -75,7 +75,7 @@ class FuzzySystem:
         object.__setattr__(self, "rules", tuple(tuple(row) for row in self.rules))
         problem = _sets_problem(self.labels, self.peaks) or _rules_problem(self.labels, self.rules)
         if problem:
-            raise ValueError("%s: %s" % problem)
+            raise ValueError("{}: {}".format(*problem))
         index = {label: k for k, label in enumerate(self.labels)}
         object.__setattr__(self, "_outputs", tuple(tuple(index[out] for out in row) for row in self.rules))
         object.__setattr__(self, "_widths", tuple(b - a for a, b in zip(self.peaks, self.peaks[1:])))

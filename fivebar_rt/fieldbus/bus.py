@@ -22,7 +22,8 @@ from __future__ import annotations
 import difflib
 import importlib
 import inspect
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import can
 

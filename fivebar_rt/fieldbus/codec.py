@@ -12,7 +12,6 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-
 # name -> (index, sub-index, struct code). Sizes follow from the struct code.
 OBJECTS: dict[str, tuple[int, int, str]] = {
     "error_code": (0x603F, 0, "H"),                 # UNSIGNED16
@@ -78,7 +77,7 @@ class PdoLayout:
     mapping: tuple[int, ...]         # mapping entries, in order
 
     @classmethod
-    def of(cls, entries) -> "PdoLayout":
+    def of(cls, entries) -> PdoLayout:
         entries = tuple(entries)
         unknown = [e for e in entries if e not in OBJECTS]
         if unknown:

@@ -22,16 +22,34 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import can
 
 from ..hardware import Condition, Power
 from . import sdo_setup
 from .cia402 import STOPPED_STATES, CiA402State, Target, next_controlword, reached, state_from_statusword
-from .codec import (EMCY_BASE, EMCY_STRUCT, HB_BOOTUP, HB_OPERATIONAL, HB_STATES, HEARTBEAT_BASE, NMT_COB_ID,
-                    NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION, NMT_START, SDO_DOWNLOAD_EXPEDITED_4,
-                    SDO_DOWNLOAD_RESPONSE, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID, TPDO_BASE, RPDO_BASE, emcy_text)
+from .codec import (
+    EMCY_BASE,
+    EMCY_STRUCT,
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_STATES,
+    HEARTBEAT_BASE,
+    NMT_COB_ID,
+    NMT_ENTER_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_START,
+    RPDO_BASE,
+    SDO_DOWNLOAD_EXPEDITED_4,
+    SDO_DOWNLOAD_RESPONSE,
+    SDO_RX_BASE,
+    SDO_TX_BASE,
+    SYNC_COB_ID,
+    TPDO_BASE,
+    emcy_text,
+)
 from .errors import FieldbusError
 from .profile import AxisConfig, DriveProfile, load_eds
 

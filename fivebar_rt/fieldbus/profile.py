@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+
 from fivebar_rt.config import ConfigError, Range, checked, from_mapping, load_yaml, required
 
 from .codec import DATA_TYPES, OBJECTS, PdoLayout

@@ -4,6 +4,7 @@
 
 See docs/log-format.md for the file format and the flag bits, docs/log-benchmarks.md for the measurements.
 """
+from .direct import DirectLogWriter
 from .reader import Event, Log, LogReader, SalvageReport, log_parts, read_log
 from .record import (
     CYCLE_FIELD_NAMES,
@@ -22,7 +23,6 @@ from .record import (
     phase_of,
     unpack_cycle,
 )
-from .direct import DirectLogWriter
 from .sink import LogError, LogSettings, part_path
 from .writer import LogWriter
 

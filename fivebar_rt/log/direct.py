@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from .record import CDR_HEADER, CYCLE_STRUCT
 from .sink import LogError, McapSink, checked_settings, config_yaml
@@ -37,7 +38,7 @@ class DirectLogWriter:
         self._closed = False
         self._pack = CYCLE_STRUCT.pack
 
-    def start(self) -> "DirectLogWriter":
+    def start(self) -> DirectLogWriter:
         if self._started:
             raise LogError(f"{self.path}: writer already started")
         self._sink.open()

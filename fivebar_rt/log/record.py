@@ -15,7 +15,7 @@ from __future__ import annotations
 import enum
 import re
 import struct
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 CYCLE_TOPIC = "/fivebar/cycle"
 EVENT_TOPIC = "/fivebar/event"

@@ -13,9 +13,10 @@ import os
 import socket
 import struct
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 from ..config import ConfigError, Range, checked, from_mapping, positive
 from .record import (
@@ -31,6 +32,7 @@ from .record import (
     encode_event,
 )
 from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
+
 
 def _field_reader(*names: str) -> struct.Struct:
     """Unpacks the named float64 fields (in record order) from one CDR cycle record."""
@@ -93,7 +95,7 @@ class LogSettings:
     live_hz: float = checked(50.0, Range(0.0, 1000.0, "Hz", low_open=True), "a rate of /fivebar/cycle messages")
 
     @classmethod
-    def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
+    def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> LogSettings:
         return from_mapping(cls, {} if data is None else data, source, key)
 
 
@@ -224,7 +226,7 @@ class McapSink:
         meta = {
             "version": __version__,
             "host": socket.gethostname(),
-            "start_time": datetime.datetime.fromtimestamp(now / 1e9, datetime.timezone.utc).isoformat(),
+            "start_time": datetime.datetime.fromtimestamp(now / 1e9, datetime.UTC).isoformat(),
         }
         meta.update(self.user_metadata)
         meta.update({

@@ -30,8 +30,9 @@ import sys
 import time
 import uuid
 import weakref
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from .record import CYCLE_STRUCT
 from .ring import (
@@ -48,9 +49,9 @@ from .ring import (
     SLOT,
     STARTING,
     STATE,
+    WRITTEN,
     R,
     W,
-    WRITTEN,
     read_error,
     slot_event,
 )
@@ -106,7 +107,7 @@ class LogWriter:
         self._buf = None
 
     # -- lifecycle
-    def start(self) -> "LogWriter":
+    def start(self) -> LogWriter:
         from multiprocessing import shared_memory
 
         if self._shm is not None or self._closed:

@@ -67,7 +67,7 @@ class AssemblyTracker:
     def reset(self) -> None:
         self.near = None
 
-    def update(self, th2, th5) -> "LinkState":
+    def update(self, th2, th5) -> LinkState:
         ls = link_state(self.g, th2, th5, self.assembly, self.near)
         self.near = (ls.px, ls.py)
         return ls

@@ -31,19 +31,19 @@ class FiveBar:
         self.mass_and_bias_at = functools.partial(dynamics.mass_and_bias, self.geometry, self.inertia)
 
     @classmethod
-    def table1(cls) -> "FiveBar":
+    def table1(cls) -> FiveBar:
         return cls(TABLE1)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "FiveBar":
+    def from_yaml(cls, path: str | Path) -> FiveBar:
         return cls.from_config(load_robot_config(path))
 
     @classmethod
-    def from_config(cls, config) -> "FiveBar":
+    def from_config(cls, config) -> FiveBar:
         """The robot of a `RobotConfig`, with its motor friction."""
         return cls(config.robot, config.friction)
 
-    def replaced(self, **changes) -> "FiveBar":
+    def replaced(self, **changes) -> FiveBar:
         """The same robot with some parameters changed (e.g. a perturbed plant)."""
         return FiveBar(dataclasses.replace(self.params, **changes), self.friction)
 

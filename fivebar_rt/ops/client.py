@@ -26,7 +26,7 @@ import stat
 import struct
 import sys
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from .protocol import MAX_REPLY_BYTES, SERVICE_USER, encode_request, fallback_socket_path
 
@@ -173,13 +173,13 @@ def _exchange(path: str, cmd: str, timeout_s: float, deadline: float, owner: int
         while not data.endswith(b"\n") and len(data) < MAX_REPLY_BYTES:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise socket.timeout
+                raise TimeoutError
             sock.settimeout(remaining)
             chunk = sock.recv(65536)
             if not chunk:
                 break
             data += chunk
-    except socket.timeout:
+    except TimeoutError:
         raise OperatorError(f"the daemon on {path} did not answer within {timeout_s:g} s") from None
     except OSError as exc:
         if exc.errno == errno.EAGAIN:

@@ -59,10 +59,18 @@ import stat
 import struct
 import threading
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
-from .protocol import (MAX_REQUEST_BYTES, PRIORITY_COMMANDS, SOCKET_MODE, RequestError, encode_reply,
-                       fallback_socket_path, parse_request)
+from .protocol import (
+    MAX_REQUEST_BYTES,
+    PRIORITY_COMMANDS,
+    SOCKET_MODE,
+    RequestError,
+    encode_reply,
+    fallback_socket_path,
+    parse_request,
+)
 
 _monotonic_ns = time.monotonic_ns
 _PEERCRED = struct.Struct("3i")

@@ -31,12 +31,33 @@ from typing import TYPE_CHECKING
 
 from fivebar_rt.fieldbus.cia402 import CiA402State as S
 from fivebar_rt.fieldbus.profile import AxisConfig, DriveProfile, load_eds
-from fivebar_rt.sim.sdo_server import (ABORT_INCOMPATIBLE, ABORT_LENGTH_HIGH, ABORT_LENGTH_LOW, ABORT_NO_OBJECT,
-                                       ABORT_NO_SUBINDEX, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH, ABORT_READ_ONLY,
-                                       ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE, ABORT_VALUE_HIGH, ABORT_VALUE_LOW,
-                                       ABORT_WRITE_ONLY, SdoAbort, SdoServer)
-from fivebar_rt.sim.states import (C_FAULT_RESET, NMT_INITIALISING, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL,
-                                   NMT_STOPPED, STATUSWORD, TRANSITIONS, decode_command)
+from fivebar_rt.sim.sdo_server import (
+    ABORT_INCOMPATIBLE,
+    ABORT_LENGTH_HIGH,
+    ABORT_LENGTH_LOW,
+    ABORT_NO_OBJECT,
+    ABORT_NO_SUBINDEX,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
+    ABORT_READ_ONLY,
+    ABORT_UNSUPPORTED_ACCESS,
+    ABORT_VALUE,
+    ABORT_VALUE_HIGH,
+    ABORT_VALUE_LOW,
+    ABORT_WRITE_ONLY,
+    SdoAbort,
+    SdoServer,
+)
+from fivebar_rt.sim.states import (
+    C_FAULT_RESET,
+    NMT_INITIALISING,
+    NMT_OPERATIONAL,
+    NMT_PRE_OPERATIONAL,
+    NMT_STOPPED,
+    STATUSWORD,
+    TRANSITIONS,
+    decode_command,
+)
 
 if TYPE_CHECKING:
     from fivebar_rt.sim.drives import SimDriveSet
@@ -70,7 +91,7 @@ def _int32(x: int) -> int:
 class SimDrive(SdoServer):
     """One simulated CiA 402 slave (driven by its SimDriveSet)."""
 
-    def __init__(self, owner: "SimDriveSet", node_id: int, profile: DriveProfile, eds_path, axis: AxisConfig):
+    def __init__(self, owner: SimDriveSet, node_id: int, profile: DriveProfile, eds_path, axis: AxisConfig):
         self.owner = owner
         self.node_id = node_id
         self.profile = profile
@@ -475,7 +496,7 @@ class SimDrive(SdoServer):
                     self.hb_next_ns = now_ns + period
             wait = min(wait, self.hb_next_ns - now_ns)
         if self.nmt in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):
-            for node, entry in self.consumers.items():
+            for entry in self.consumers.values():
                 timeout, last = entry
                 if last is None:
                     continue                               # monitoring starts at the first heartbeat

@@ -38,7 +38,7 @@ import collections
 import struct
 import threading
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import can
 

@@ -70,7 +70,7 @@ def read_drive_side(config_path: str | Path, bus_override: str | None = None):
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM. ConfigError / FieldbusError propagate (the CLI prints them, exit 2)."""
     from fivebar_rt.sim.drives import SimDriveSet
-    from fivebar_rt.sim.plant import make_plant      # lazily: the plant is another room
+    from fivebar_rt.sim.plant import make_plant  # lazily: the plant is another room
 
     bus_kwargs, profile, axes = read_drive_side(args.config, args.bus)
     plant = make_plant(args.config)

@@ -37,31 +37,42 @@ class Power(enum.IntEnum):
     DISABLED = 3         # every axis disabled or in fault: no torque
 
 
+# Members are read-only properties: the daemon only reads them, and an implementation may hold each
+# as a plain attribute or compute it (the master's AxisFeedback.condition).
 class AxisHealth(Protocol):
     """One axis as `health()` reports it (the same objects every call: nothing allocated)."""
-    condition: Condition      # checked first, in this priority
-    stale_cycles: int         # consecutive cycles without fresh feedback
-    detail: str               # a person's account of condition (or of the staleness), e.g. "node 2: no heartbeat"
+    @property
+    def condition(self) -> Condition: ...      # checked first, in this priority
+    @property
+    def stale_cycles(self) -> int: ...         # consecutive cycles without fresh feedback
+    @property
+    def detail(self) -> str: ...               # a person's account of condition (or of the staleness), e.g. "node 2: no heartbeat"
 
 
 class AxisReading(Protocol):
-    angle_rad: float          # the motor angle, calibrated (absolute link angle)
-    torque_actual_nm: float   # the drive's measured torque (0 if the drive does not report it)
-    statusword: int           # the drive's raw status word, logged as it came
-    fresh: bool               # this cycle's sample arrived before the deadline
+    @property
+    def angle_rad(self) -> float: ...          # the motor angle, calibrated (absolute link angle)
+    @property
+    def torque_actual_nm(self) -> float: ...   # the drive's measured torque (0 if the drive does not report it)
+    @property
+    def statusword(self) -> int: ...           # the drive's raw status word, logged as it came
+    @property
+    def fresh(self) -> bool: ...               # this cycle's sample arrived before the deadline
 
 
 class Feedback(Protocol):
     """What `read` returns: the same object every cycle."""
-    axes: Sequence[AxisReading]
-    events: object            # truthy while events wait for drain_events()
+    @property
+    def axes(self) -> Sequence[AxisReading]: ...
+    @property
+    def events(self) -> object: ...            # truthy while events wait for drain_events()
 
 
 class Hardware(Protocol):
     def boot(self, timeout_s: float) -> None: ...
     def configure(self) -> None: ...
     def start(self) -> None: ...
-    def shutdown(self) -> None: ...
+    def shutdown(self) -> str | None: ...      # what the bus refused while stopping, one line; None: all taken
 
     def read(self, deadline_ns: int) -> Feedback: ...
     def write(self, *torques_nm: float) -> None: ...

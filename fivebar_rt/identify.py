@@ -236,7 +236,7 @@ def fit(samples: Sequence[Samples], robot: FiveBar, smoothing_radps: float = 0.0
     theta_f, *_ = _solve(Af, bf)
     cv = float(np.sqrt(np.mean((bc - Ac @ theta_f) ** 2))) if len(bc) else math.nan
     seconds = 0.0
-    notes = []
+    notes: list[str] = []
     sources = {s.torque_source for s in samples}
     return Identification(
         names=names, values=theta, std_errors=std, condition=cond,

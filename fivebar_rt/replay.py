@@ -20,10 +20,17 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .log import Flag, Log, LogError, Phase, log_parts, phase_of, read_log
+
+if TYPE_CHECKING:   # annotations only: replay imports these lazily, per command
+    from .control.build import ControllersConfig
+    from .control.fuzzy import FuzzySystem
+    from .model.params import RobotConfig
+    from .trajectory import PathConfig
 
 CONVERGED_TOL_M = 1e-3   # "within 1 mm and stays"
 
@@ -140,19 +147,19 @@ def load_log(paths: Sequence[str | os.PathLike], fields: Sequence[str] | None = 
     """The cycles of one run: the files given, in order (the parts of a rotated run),
     or one file — then with its rotated parts (run.001.mcap, ...) when they exist.
     Unfinalised files are salvaged by the reader (`log.salvage` says what was lost)."""
-    paths = [Path(p) for p in paths]
-    if not paths:
+    files = [Path(p) for p in paths]
+    if not files:
         raise LogError("no log file given")
-    for p in paths:
+    for p in files:
         if not p.exists():
             raise LogError(f"{p}: no such file")
         if p.is_dir():
             raise LogError(f"{p}: is a directory, not an MCAP log")
-    if len(paths) == 1:
-        parts = log_parts(paths[0])
-        log = read_log(parts if len(parts) > 1 else paths[0], fields=fields)
+    if len(files) == 1:
+        parts = log_parts(files[0])
+        log = read_log(parts if len(parts) > 1 else files[0], fields=fields)
     else:
-        log = read_log(paths, fields=fields)
+        log = read_log(files, fields=fields)
     if len(log) == 0:   # a file cut before its first chunk, like one cut inside its header: nothing to replay
         raise LogError(f"{log.salvage.path}: no cycle data recoverable: {log.salvage.text}")
     return log
@@ -289,14 +296,15 @@ def summarize(log: Log) -> LogSummary:
     bad = step != 1
     t = log["t"]
     bit = lambda b: int(np.count_nonzero(flags & int(b)))  # noqa: E731
-    timing = {}
+    timing: dict[str, tuple[float, float, float, float]] = {}
     for name in TIMING_FIELDS:
         if name in log.fields:
             values = log[name]
             values = values[np.isfinite(values)]
             if len(values):
                 q = np.percentile(values, [50.0, 99.0, 99.9, 100.0])
-                timing[name] = tuple(float(v) for v in q)
+                median, p99, p999, top = (float(v) for v in q)
+                timing[name] = (median, p99, p999, top)
     late = 0
     if period is not None and "wake_late_us" in log.fields:
         late = int(np.count_nonzero(log["wake_late_us"] >= period * 1e6))
@@ -410,13 +418,13 @@ class RunConfig:
     """What a re-run needs, rebuilt from a log's `config.yaml` attachment."""
 
     kind: str                 # "daemon" | "simulate"
-    robot_config: object      # RobotConfig
-    controllers: object       # ControllersConfig
+    robot_config: RobotConfig
+    controllers: ControllersConfig
     controller: str
     period_s: float
-    path_config: object       # PathConfig of the tracked path
+    path_config: PathConfig   # of the tracked path
     approach_speed_mps: float | None = None   # daemon: the move to the path's start
-    fuzzy: object = None      # FuzzySystem from the attachment's `fuzzy`; None: config/fuzzy.yaml of this checkout
+    fuzzy: FuzzySystem | None = None   # from the attachment's `fuzzy`; None: config/fuzzy.yaml of this checkout
 
 
 def run_config(log: Log) -> RunConfig:
@@ -738,7 +746,8 @@ def _initial_speeds(log: Log, period: float) -> tuple[float, float]:
     """Motor speeds at cycle 0 from the first logged angles (a quadratic over 20 ms)."""
     n = min(len(log), max(3, int(round(0.02 / period))))
     t = np.arange(n) * period
-    return tuple(float(np.polyfit(t, np.asarray(log[f][:n], dtype=float), 2)[1]) for f in ("th2", "th5"))
+    w2, w5 = (float(np.polyfit(t, np.asarray(log[f][:n], dtype=float), 2)[1]) for f in ("th2", "th5"))
+    return w2, w5
 
 
 def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | None = None,

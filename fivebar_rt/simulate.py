@@ -39,7 +39,7 @@ class SimulationRun:
         return self.scenario.duration_s / self.wall_s
 
 
-def start_state(robot: FiveBar, scenario: ScenarioConfig, trajectory: JointTrajectory):
+def start_state(robot: FiveBar, scenario: ScenarioConfig, trajectory: JointTrajectory) -> tuple[float, float, float, float]:
     """(th2, th5, w2, w5) the plant starts in, checked against the workspace."""
     from .control.base import JointReference
     ref = trajectory.reference(0.0, JointReference())
@@ -74,7 +74,7 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
                        motors.torque_limit_nm)
 
     cycles = int(round(scenario.duration_s / dt)) + 1
-    rows = []   # one tuple per cycle in RECORDED's order: half the cost of a store per column
+    rows: list[tuple] = []   # one tuple per cycle in RECORDED's order: half the cost of a store per column
     record = rows.append
     state, ref = step.state, step.ref
     compute, advance = step.compute, plant.step_and_read

@@ -300,7 +300,7 @@ class FuzzySurface:
         self._crease_parity = [(cell // half) & 1 for cell in range(len(nodes) - 1)]
         self._moment = moment.ravel().tolist()
         self._area = area.ravel().tolist()
-        self._max_error = None
+        self._max_error: float | None = None
 
     @property
     def max_error(self) -> float:

@@ -67,6 +67,8 @@ class FSMCGains(SlidingGains):
 
 
 class _SlidingBase:
+    band: float     # the boundary layer's half-width in s (rad/s): each law sets its own
+
     def __init__(self, robot: FiveBar, gains: SlidingGains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
         self.mass_and_bias = robot.mass_and_bias_at

@@ -122,11 +122,11 @@ _STEP = {
 }
 
 # Flattened for the hot path: index = target * 16 + state.
-_TABLE = [CW_DISABLE_VOLTAGE] * 48
+_table = [CW_DISABLE_VOLTAGE] * 48
 for _t, _row in _STEP.items():
     for _s, _cw in _row.items():
-        _TABLE[_t * 16 + _s] = _cw
-_TABLE = tuple(_TABLE)
+        _table[_t * 16 + _s] = _cw
+_TABLE = tuple(_table)
 
 
 def next_controlword(target: int, state: int, last_cw: int) -> int:

@@ -23,7 +23,7 @@ import collections
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import can
 
@@ -219,7 +219,7 @@ class Master:
         self._sdo_timeout = sdo_timeout_s
         self._max_frames = max_frames_per_collect
         self._od = tuple(load_eds(profile.eds_path, a.node_id) for a in axes)
-        self._network = None
+        self._network: Any = None       # a canopen.Network once the set-up phase needs SDO (canopen is imported then)
         self._running = False
         self._in_collect = False
 

@@ -252,7 +252,7 @@ class LogReader:
         self._metadata: dict[str, dict[str, str]] = {}
         self._attachments: dict[str, bytes] = {}
         self._other_messages = 0
-        self._framed = None
+        self._framed: np.dtype | None = None
         self._missing: list[str] = []
         self._summary_channels(buf, size)
         saw_header = False

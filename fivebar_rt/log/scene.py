@@ -53,7 +53,7 @@ LINE_STRIP = 0
 DIGITS = 5   # coordinates to 10 µm: finer than any screen shows, and a third of the JSON of full floats
 
 
-def linkage_points(geometry: kinematics.Geometry, assembly: int, th2: float, th5: float):
+def linkage_points(geometry: kinematics.Geometry, assembly: int, th2: float, th5: float) -> list[tuple[float, float]] | None:
     """[O2, A, P, B, O5] as (x, y) in m (rounded to DIGITS), or None where the angles do not close
     the linkage (or are not finite: JSON has no NaN)."""
     if not (math.isfinite(th2) and math.isfinite(th5)):
@@ -73,7 +73,7 @@ def _sphere(x, y, diameter, color):
     return {"pose": pose, "size": {"x": diameter, "y": diameter, "z": diameter}, "color": color}
 
 
-def scene_update(log_time_ns: int, points, x_ref: float, y_ref: float) -> bytes:
+def scene_update(log_time_ns: int, points: list[tuple[float, float]], x_ref: float, y_ref: float) -> bytes:
     """One SceneUpdate: the links as a line strip, the joints and the tool as spheres, the reference
     point when it is finite. Entities replace the previous ones by id."""
     stamp = {"sec": log_time_ns // 1_000_000_000, "nsec": log_time_ns % 1_000_000_000}

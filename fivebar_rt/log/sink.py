@@ -16,7 +16,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 
 from ..config import ConfigError, Range, checked, from_mapping, positive
 from .record import (
@@ -32,6 +32,12 @@ from .record import (
     encode_event,
 )
 from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
+
+if TYPE_CHECKING:   # annotations only: mcap is imported when a part opens, the live view in the logger process
+    from mcap.writer import Writer
+
+    from ..model.kinematics import Geometry
+    from .live import LiveView
 
 
 def _field_reader(*names: str) -> struct.Struct:
@@ -160,7 +166,8 @@ class McapSink:
     """
 
     def __init__(self, path, *, config_yaml: bytes, metadata: Mapping[str, str], rate_hz: float,
-                 settings: LogSettings, run_id: str, overwrite: bool = False, linkage=None):
+                 settings: LogSettings, run_id: str, overwrite: bool = False,
+                 linkage: tuple[Geometry, int] | None = None):
         self.base = Path(path)
         # (Geometry, assembly sign): draw /fivebar/scene every `_scene_every` cycles from the records' angles
         self.linkage = linkage if settings.scene_hz > 0 else None
@@ -178,11 +185,11 @@ class McapSink:
         self.cycles_total = 0
         self.events_total = 0
         self.durable_cycles = 0  # cycles in chunks handed to the OS: what a kill of this process leaves
-        self._writer = None
-        self._file = None
+        self._writer: Writer | None = None
+        self._file: BinaryIO | None = None
         self._next_flush = 0.0
         self._dirty = False
-        self.live = None   # a log.live.LiveView the logger process attaches (log.live_port): gets every message too
+        self.live: LiveView | None = None   # a log.live.LiveView the logger process attaches (log.live_port): gets every message too
 
     # -- files
     def open(self) -> None:
@@ -246,9 +253,9 @@ class McapSink:
         self._file.flush()
         self._part_cycles = 0
         self._part_events = 0
-        self._part_first = None  # (cycle, t)
-        self._part_t0 = None
-        self._part_last = None
+        self._part_first: tuple[int, float] | None = None  # (cycle, t)
+        self._part_t0: float | None = None
+        self._part_last: tuple[int, float] | None = None
         self._part_opened = time.monotonic()
         self._next_flush = time.monotonic() + self.settings.flush_interval_s
         self._dirty = False

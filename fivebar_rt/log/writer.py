@@ -32,7 +32,7 @@ import uuid
 import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .record import CYCLE_STRUCT
 from .ring import (
@@ -56,6 +56,9 @@ from .ring import (
     slot_event,
 )
 from .sink import LogError, checked_settings, config_yaml, part_path
+
+if TYPE_CHECKING:   # annotations only: start() imports it
+    from multiprocessing import shared_memory
 
 
 class LogWriter:
@@ -96,15 +99,15 @@ class LogWriter:
         self._cycles_dropped = 0
         self._failure: str | None = None   # why the logger stopped mid-run (check())
         self._in_file: int | None = None   # after close() of a failed run: cycles read back from the file
-        self._shm = None
-        self._proc = None
+        self._shm: shared_memory.SharedMemory | None = None
+        self._proc: subprocess.Popen | None = None
         self._closed = False
         self._part = 0
         self._on_disk = self._written = 0
         self._pack = CYCLE_STRUCT.pack_into
         self._error: str | None = None
         self._hdr = _dummy_header()  # so that write_cycle before start() reaches _drop()
-        self._buf = None
+        self._buf: memoryview | None = None
 
     # -- lifecycle
     def start(self) -> LogWriter:

@@ -50,7 +50,7 @@ def lumped(p) -> Inertia:
         gx=p.gravity_mps2[0], gy=p.gravity_mps2[1])
 
 
-def mass_and_bias(g: Geometry, k: Inertia, ls: LinkState, w2, w5):
+def mass_and_bias(g: Geometry, k: Inertia, ls: LinkState, w2, w5) -> tuple[float, float, float, float, float]:
     """(m11, m12, m22, h2, h5) of M q̈ + h = τ at this pose and speed.
 
     Written out per body (velocity of link 3's point at distance r from A:

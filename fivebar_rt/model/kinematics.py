@@ -62,7 +62,8 @@ class AssemblyTracker:
     """
 
     def __init__(self, g: Geometry, assembly: int):
-        self.g, self.assembly, self.near = g, assembly, None
+        self.g, self.assembly = g, assembly
+        self.near: tuple[float, float] | None = None
 
     def reset(self) -> None:
         self.near = None

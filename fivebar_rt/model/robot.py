@@ -69,7 +69,7 @@ class FiveBar:
         return kinematics.singularity_measures(self.link_state(th2, th5, assembly))
 
     # --- dynamics -------------------------------------------------------------
-    def mass_and_bias(self, th2, th5, w2, w5, assembly=None):
+    def mass_and_bias(self, th2, th5, w2, w5, assembly=None) -> tuple[float, float, float, float, float]:
         """(m11, m12, m22, h2, h5) with M·[a2, a5] + h = [T2, T5]."""
         ls = kinematics.link_state(self.geometry, th2, th5, assembly or self.assembly)
         return dynamics.mass_and_bias(self.geometry, self.inertia, ls, w2, w5)

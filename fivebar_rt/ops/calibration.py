@@ -179,7 +179,7 @@ def calibrated_axes(config, *, sim: bool):
 # --- on the bus (set-up phase only: SDO reads, no enable, no torque) --------------------------
 def read_counts(master, node_ids, samples: int = 5, interval_s: float = 0.02) -> list[list[int]]:
     """0x6064 of each node, `samples` times `interval_s` apart (for a stillness check)."""
-    readings = [[] for _ in node_ids]
+    readings: list[list[int]] = [[] for _ in node_ids]
     for k in range(samples):
         if k:
             time.sleep(interval_s)

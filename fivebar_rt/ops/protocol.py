@@ -41,8 +41,10 @@ def parse_request(line: bytes) -> tuple[str, dict]:
     if text.startswith("{"):
         try:
             request = json.loads(text)
-        except ValueError as exc:
+        except json.JSONDecodeError as exc:
             raise RequestError(f"request is not valid JSON ({exc.msg} at column {exc.colno})") from None
+        except ValueError as exc:       # not a syntax error: e.g. an integer past Python's digit limit
+            raise RequestError(f"request is not valid JSON ({exc})") from None
         if not isinstance(request, dict):
             raise RequestError("request must be a JSON object")
         cmd = request.get("cmd")

@@ -300,7 +300,7 @@ class ControlServer:
     def _sweep(self, now_ns: int) -> None:
         """Answer and close connections that sent no complete request in time (checked ≈ every 100 ms; at most
         _SWEEP_PER_POLL per call, oldest first: the slots are in the order they were given)."""
-        expired = []
+        expired: list[_Client] = []
         for client in self._clients.values():
             if now_ns - client.since_ns <= self.request_timeout_ns or len(expired) >= _SWEEP_PER_POLL:
                 break

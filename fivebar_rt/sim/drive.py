@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import collections
 import struct
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from fivebar_rt.fieldbus.cia402 import CiA402State as S
 from fivebar_rt.fieldbus.profile import AxisConfig, DriveProfile, load_eds
@@ -81,7 +81,9 @@ class _Pdo:
     def __init__(self, comm: int, mapping: int):
         self.comm, self.mapping = comm, mapping
         self.cob_id, self.valid, self.transmission_type = 0, False, 0
-        self.struct, self.keys, self.last = None, (), None
+        self.struct: struct.Struct | None = None
+        self.keys: tuple[tuple[int, int], ...] = ()
+        self.last: bytes | None = None
 
 
 def _int32(x: int) -> int:
@@ -97,7 +99,7 @@ class SimDrive(SdoServer):
         self.profile = profile
         self.axis = axis
         self.od = load_eds(eds_path, node_id)
-        self.values: dict[tuple[int, int], object] = {}
+        self.values: dict[tuple[int, int], Any] = {}     # int, str or bytes, by the object's data type
         self.nmt = NMT_INITIALISING
         self.state = S.NOT_READY_TO_SWITCH_ON
         self.prev_cw = 0
@@ -124,7 +126,7 @@ class SimDrive(SdoServer):
         self.silent = False
         self.jump_counts = 0
         # statistics
-        self.stats = collections.Counter()
+        self.stats: collections.Counter[str] = collections.Counter()
         for index in self.od:
             if 0x1400 <= index < 0x1600:
                 self.rpdos.append(_Pdo(index, index + 0x200))
@@ -397,6 +399,7 @@ class SimDrive(SdoServer):
     def on_rpdo(self, pdo: _Pdo, data) -> None:
         if self.nmt != NMT_OPERATIONAL:
             return
+        assert pdo.struct is not None                       # _rpdo_by_cob holds compiled PDOs only
         if len(data) != pdo.struct.size:
             self.stats["rpdo_bad_length"] += 1
             self.owner._emcy(self, EMCY_PDO_LENGTH if len(data) < pdo.struct.size else EMCY_PDO_LENGTH_EXCEEDED,
@@ -409,6 +412,7 @@ class SimDrive(SdoServer):
             self._apply_rpdo(pdo, bytes(data))
 
     def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
+        assert pdo.struct is not None                       # its callers pass compiled PDOs only
         values = pdo.struct.unpack(data)
         cw = None
         for key, val in zip(pdo.keys, values):

@@ -12,6 +12,9 @@ module is the protocol around them.
 """
 from __future__ import annotations
 
+import collections
+from typing import TYPE_CHECKING, Any
+
 from fivebar_rt.sim.states import NMT_OPERATIONAL, NMT_PRE_OPERATIONAL
 
 ABORT_TOGGLE = 0x05030000
@@ -42,6 +45,18 @@ class SdoAbort(Exception):
 class SdoServer:
     """Mixin of SimDrive: the SDO protocol on top of its `read`/`write`/`variable`, answering through
     its owner's bus. Uses the drive's `nmt`, `stats`, `node_id`, `owner` and `_sdo` (transfer state)."""
+
+    # the drive's, declared for the type checker
+    nmt: int
+    node_id: int
+    owner: Any
+    stats: collections.Counter[str]
+    _sdo: tuple | None
+
+    if TYPE_CHECKING:
+        def variable(self, index: int, sub: int) -> Any: ...
+        def read(self, index: int, sub: int) -> bytes: ...
+        def write(self, index: int, sub: int, data: bytes) -> None: ...
 
     def on_sdo(self, data) -> None:
         if self.nmt not in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):

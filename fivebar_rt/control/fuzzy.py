@@ -75,7 +75,7 @@ class FuzzySystem:
         object.__setattr__(self, "rules", tuple(tuple(row) for row in self.rules))
         problem = _sets_problem(self.labels, self.peaks) or _rules_problem(self.labels, self.rules)
         if problem:
-            raise ValueError("%s: %s" % problem)
+            raise ValueError("{}: {}".format(*problem))
         index = {label: k for k, label in enumerate(self.labels)}
         object.__setattr__(self, "_outputs", tuple(tuple(index[out] for out in row) for row in self.rules))
         object.__setattr__(self, "_widths", tuple(b - a for a, b in zip(self.peaks, self.peaks[1:])))
@@ -300,7 +300,7 @@ class FuzzySurface:
         self._crease_parity = [(cell // half) & 1 for cell in range(len(nodes) - 1)]
         self._moment = moment.ravel().tolist()
         self._area = area.ravel().tolist()
-        self._max_error = None
+        self._max_error: float | None = None
 
     @property
     def max_error(self) -> float:

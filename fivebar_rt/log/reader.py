@@ -20,9 +20,10 @@ import mmap
 import os
 import struct
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -252,7 +253,7 @@ class LogReader:
         self._metadata: dict[str, dict[str, str]] = {}
         self._attachments: dict[str, bytes] = {}
         self._other_messages = 0
-        self._framed = None
+        self._framed: np.dtype | None = None
         self._missing: list[str] = []
         self._summary_channels(buf, size)
         saw_header = False

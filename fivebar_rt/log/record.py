@@ -16,7 +16,7 @@ import enum
 import math
 import re
 import struct
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 CYCLE_TOPIC = "/fivebar/cycle"
 EVENT_TOPIC = "/fivebar/event"

@@ -13,9 +13,10 @@ import os
 import socket
 import struct
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 
 from ..config import ConfigError, Invalid, Range, checked, from_mapping, positive
 from .record import (
@@ -33,6 +34,13 @@ from .record import (
     encode_event,
 )
 from .scene import SCENE_SCHEMA, SCENE_SCHEMA_NAME, SCENE_TOPIC, linkage_points, scene_update
+
+if TYPE_CHECKING:   # annotations only: mcap is imported when a part opens, the live view in the logger process
+    from mcap.writer import Writer
+
+    from ..model.kinematics import Geometry
+    from .live import LiveView
+
 
 def _field_reader(*names: str) -> struct.Struct:
     """Unpacks the named fields (in record order) from one CDR cycle record."""
@@ -107,7 +115,7 @@ class LogSettings:
                                          f"would be deleted as soon as it is finished, got {self.keep_mb:g}")
 
     @classmethod
-    def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> "LogSettings":
+    def from_mapping(cls, data: Mapping | None, source: str, key: str = "log") -> LogSettings:
         return from_mapping(cls, {} if data is None else data, source, key)
 
 
@@ -172,7 +180,8 @@ class McapSink:
     """
 
     def __init__(self, path, *, config_yaml: bytes, metadata: Mapping[str, str], rate_hz: float,
-                 settings: LogSettings, run_id: str, overwrite: bool = False, linkage=None):
+                 settings: LogSettings, run_id: str, overwrite: bool = False,
+                 linkage: tuple[Geometry, int] | None = None):
         self.base = Path(path)
         # (Geometry, assembly sign): draw /fivebar/scene every `_scene_every` cycles from the records' angles
         self.linkage = linkage if settings.scene_hz > 0 else None
@@ -190,11 +199,11 @@ class McapSink:
         self.cycles_total = 0
         self.events_total = 0
         self.durable_cycles = 0  # cycles in chunks handed to the OS: what a kill of this process leaves
-        self._writer = None
-        self._file = None
+        self._writer: Writer | None = None
+        self._file: BinaryIO | None = None
         self._next_flush = 0.0
         self._dirty = False
-        self.live = None   # a log.live.LiveView the logger process attaches (log.live_port): gets every message too
+        self.live: LiveView | None = None   # attached by the logger process (log.live_port): gets every message too
         self.deleted: list[Path] = []   # finished parts removed under log.keep_mb
 
     # -- files
@@ -239,7 +248,7 @@ class McapSink:
         meta = {
             "version": __version__,
             "host": socket.gethostname(),
-            "start_time": datetime.datetime.fromtimestamp(now / 1e9, datetime.timezone.utc).isoformat(),
+            "start_time": datetime.datetime.fromtimestamp(now / 1e9, datetime.UTC).isoformat(),
         }
         meta.update(self.user_metadata)
         meta.update({
@@ -259,9 +268,9 @@ class McapSink:
         self._file.flush()
         self._part_cycles = 0
         self._part_events = 0
-        self._part_first = None  # (cycle, t)
-        self._part_t0 = None
-        self._part_last = None
+        self._part_first: tuple[int, float] | None = None  # (cycle, t)
+        self._part_t0: float | None = None
+        self._part_last: tuple[int, float] | None = None
         self._part_opened = time.monotonic()
         self._next_flush = time.monotonic() + self.settings.flush_interval_s
         self._dirty = False

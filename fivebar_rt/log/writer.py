@@ -30,8 +30,9 @@ import sys
 import time
 import uuid
 import weakref
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 from .record import CYCLE_STRUCT, saturated
 from .ring import (
@@ -48,13 +49,16 @@ from .ring import (
     SLOT,
     STARTING,
     STATE,
+    WRITTEN,
     R,
     W,
-    WRITTEN,
     read_error,
     slot_event,
 )
 from .sink import LogError, checked_settings, config_yaml, part_path
+
+if TYPE_CHECKING:   # annotations only: start() imports it
+    from multiprocessing import shared_memory
 
 
 class LogWriter:
@@ -95,18 +99,18 @@ class LogWriter:
         self._cycles_dropped = 0
         self._failure: str | None = None   # why the logger stopped mid-run (check())
         self._in_file: int | None = None   # after close() of a failed run: cycles read back from the file
-        self._shm = None
-        self._proc = None
+        self._shm: shared_memory.SharedMemory | None = None
+        self._proc: subprocess.Popen | None = None
         self._closed = False
         self._part = 0
         self._on_disk = self._written = 0
         self._pack = CYCLE_STRUCT.pack_into
         self._error: str | None = None
         self._hdr = _dummy_header()  # so that write_cycle before start() reaches _drop()
-        self._buf = None
+        self._buf: memoryview | None = None
 
     # -- lifecycle
-    def start(self) -> "LogWriter":
+    def start(self) -> LogWriter:
         from multiprocessing import shared_memory
 
         if self._shm is not None or self._closed:

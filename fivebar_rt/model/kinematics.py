@@ -62,12 +62,13 @@ class AssemblyTracker:
     """
 
     def __init__(self, g: Geometry, assembly: int):
-        self.g, self.assembly, self.near = g, assembly, None
+        self.g, self.assembly = g, assembly
+        self.near: tuple[float, float] | None = None
 
     def reset(self) -> None:
         self.near = None
 
-    def update(self, th2, th5) -> "LinkState":
+    def update(self, th2, th5) -> LinkState:
         ls = link_state(self.g, th2, th5, self.assembly, self.near)
         self.near = (ls.px, ls.py)
         return ls

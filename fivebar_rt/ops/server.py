@@ -59,10 +59,18 @@ import stat
 import struct
 import threading
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
-from .protocol import (MAX_REQUEST_BYTES, PRIORITY_COMMANDS, SOCKET_MODE, RequestError, encode_reply,
-                       fallback_socket_path, parse_request)
+from .protocol import (
+    MAX_REQUEST_BYTES,
+    PRIORITY_COMMANDS,
+    SOCKET_MODE,
+    RequestError,
+    encode_reply,
+    fallback_socket_path,
+    parse_request,
+)
 
 _monotonic_ns = time.monotonic_ns
 _PEERCRED = struct.Struct("3i")
@@ -292,7 +300,7 @@ class ControlServer:
     def _sweep(self, now_ns: int) -> None:
         """Answer and close connections that sent no complete request in time (checked ≈ every 100 ms; at most
         _SWEEP_PER_POLL per call, oldest first: the slots are in the order they were given)."""
-        expired = []
+        expired: list[_Client] = []
         for client in self._clients.values():
             if now_ns - client.since_ns <= self.request_timeout_ns or len(expired) >= _SWEEP_PER_POLL:
                 break

@@ -27,16 +27,37 @@ from __future__ import annotations
 
 import collections
 import struct
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from fivebar_rt.fieldbus.cia402 import CiA402State as S
 from fivebar_rt.fieldbus.profile import AxisConfig, DriveProfile, load_eds
-from fivebar_rt.sim.sdo_server import (ABORT_INCOMPATIBLE, ABORT_LENGTH_HIGH, ABORT_LENGTH_LOW, ABORT_NO_OBJECT,
-                                       ABORT_NO_SUBINDEX, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH, ABORT_READ_ONLY,
-                                       ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE, ABORT_VALUE_HIGH, ABORT_VALUE_LOW,
-                                       ABORT_WRITE_ONLY, SdoAbort, SdoServer)
-from fivebar_rt.sim.states import (C_FAULT_RESET, NMT_INITIALISING, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL,
-                                   NMT_STOPPED, STATUSWORD, TRANSITIONS, decode_command)
+from fivebar_rt.sim.sdo_server import (
+    ABORT_INCOMPATIBLE,
+    ABORT_LENGTH_HIGH,
+    ABORT_LENGTH_LOW,
+    ABORT_NO_OBJECT,
+    ABORT_NO_SUBINDEX,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
+    ABORT_READ_ONLY,
+    ABORT_UNSUPPORTED_ACCESS,
+    ABORT_VALUE,
+    ABORT_VALUE_HIGH,
+    ABORT_VALUE_LOW,
+    ABORT_WRITE_ONLY,
+    SdoAbort,
+    SdoServer,
+)
+from fivebar_rt.sim.states import (
+    C_FAULT_RESET,
+    NMT_INITIALISING,
+    NMT_OPERATIONAL,
+    NMT_PRE_OPERATIONAL,
+    NMT_STOPPED,
+    STATUSWORD,
+    TRANSITIONS,
+    decode_command,
+)
 
 if TYPE_CHECKING:
     from fivebar_rt.sim.drives import SimDriveSet
@@ -60,7 +81,9 @@ class _Pdo:
     def __init__(self, comm: int, mapping: int):
         self.comm, self.mapping = comm, mapping
         self.cob_id, self.valid, self.transmission_type = 0, False, 0
-        self.struct, self.keys, self.last = None, (), None
+        self.struct: struct.Struct | None = None
+        self.keys: tuple[tuple[int, int], ...] = ()
+        self.last: bytes | None = None
 
 
 def _int32(x: int) -> int:
@@ -70,13 +93,13 @@ def _int32(x: int) -> int:
 class SimDrive(SdoServer):
     """One simulated CiA 402 slave (driven by its SimDriveSet)."""
 
-    def __init__(self, owner: "SimDriveSet", node_id: int, profile: DriveProfile, eds_path, axis: AxisConfig):
+    def __init__(self, owner: SimDriveSet, node_id: int, profile: DriveProfile, eds_path, axis: AxisConfig):
         self.owner = owner
         self.node_id = node_id
         self.profile = profile
         self.axis = axis
         self.od = load_eds(eds_path, node_id)
-        self.values: dict[tuple[int, int], object] = {}
+        self.values: dict[tuple[int, int], Any] = {}     # int, str or bytes, by the object's data type
         self.nmt = NMT_INITIALISING
         self.state = S.NOT_READY_TO_SWITCH_ON
         self.prev_cw = 0
@@ -103,7 +126,7 @@ class SimDrive(SdoServer):
         self.silent = False
         self.jump_counts = 0
         # statistics
-        self.stats = collections.Counter()
+        self.stats: collections.Counter[str] = collections.Counter()
         for index in self.od:
             if 0x1400 <= index < 0x1600:
                 self.rpdos.append(_Pdo(index, index + 0x200))
@@ -376,6 +399,7 @@ class SimDrive(SdoServer):
     def on_rpdo(self, pdo: _Pdo, data) -> None:
         if self.nmt != NMT_OPERATIONAL:
             return
+        assert pdo.struct is not None                       # _rpdo_by_cob holds compiled PDOs only
         if len(data) != pdo.struct.size:
             self.stats["rpdo_bad_length"] += 1
             self.owner._emcy(self, EMCY_PDO_LENGTH if len(data) < pdo.struct.size else EMCY_PDO_LENGTH_EXCEEDED,
@@ -388,6 +412,7 @@ class SimDrive(SdoServer):
             self._apply_rpdo(pdo, bytes(data))
 
     def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
+        assert pdo.struct is not None                       # its callers pass compiled PDOs only
         values = pdo.struct.unpack(data)
         cw = None
         for key, val in zip(pdo.keys, values):
@@ -475,7 +500,7 @@ class SimDrive(SdoServer):
                     self.hb_next_ns = now_ns + period
             wait = min(wait, self.hb_next_ns - now_ns)
         if self.nmt in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):
-            for node, entry in self.consumers.items():
+            for entry in self.consumers.values():
                 timeout, last = entry
                 if last is None:
                     continue                               # monitoring starts at the first heartbeat

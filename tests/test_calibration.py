@@ -10,8 +10,8 @@ At 200 Hz, so the drives' thread answers within the TPDO deadline.
 from __future__ import annotations
 
 import dataclasses
-import os
 import math
+import os
 import signal
 import subprocess
 import sys

@@ -12,6 +12,17 @@ from typing import Protocol
 NAN = math.nan
 
 
+def _rate_range(value) -> bool:
+    return len(value) == 2 and all(100.0 <= v <= 4000.0 for v in value) and value[0] <= value[1]
+
+
+# Each law's `stable_rate_hz`: the loop rates its gains were shown to track at (benchmarks/bench_rates.py);
+# the daemon refuses a loop.rate_hz outside it. The default, the whole loop range, claims nothing.
+RATES = (100.0, 4000.0)
+RATE_RANGE = _rate_range
+RATE_TEXT = "[min, max] loop rates the gains were shown to hold, 100 ≤ min ≤ max ≤ 4000 Hz"
+
+
 class JointState:
     """Measured motor angles (rad), estimated speeds (rad/s) and the link state
     (passive links, end-effector) the estimate step derived from the angles."""

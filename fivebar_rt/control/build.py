@@ -43,7 +43,7 @@ def with_overrides(config: ControllersConfig, name: str, overrides: dict[str, st
 def build_controller(name: str, robot: FiveBar, config: ControllersConfig, dt: float, fuzzy=None):
     """The named law; `fuzzy` (a FuzzySystem) replaces the paper's for FSMC."""
     if name == "ctc":
-        return ComputedTorque(robot, config.ctc)
+        return ComputedTorque(robot, config.ctc, dt)
     if name == "smc":
         return SlidingMode(robot, config.smc, dt)
     if name == "fsmc":

@@ -21,8 +21,9 @@ from math import tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
-from .base import ControlOutput, JointReference, JointState
+from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
+from .predict import ahead
 
 FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this speed
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
@@ -50,6 +51,8 @@ class SlidingGains:
     payload_max_kg: float = checked(2.0, _PAYLOAD, "a positive bound on the payload estimate")
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
+    delay_compensation: bool = False      # control the state one period on (control/predict.py)
+    stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,6 +82,7 @@ class _SlidingBase:
         self.gamma_f = gains.friction_adaptation
         self.payload_step, self.friction_step = self.gamma * dt, self.gamma_f * dt
         self.adaptive = bool(self.gamma or self.gamma_f)
+        self.predict = gains.delay_compensation
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.reset()
@@ -92,9 +96,11 @@ class _SlidingBase:
         self.commanded2 = self.commanded5 = 0.0
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
+        self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
+        self.flight2, self.flight5 = tau2, tau5
         if self.dob_alpha:   # only the disturbance observer reads them
             a = self.applied
             a[2], a[3], a[0], a[1] = a[0], a[1], tau2, tau5
@@ -109,8 +115,18 @@ class _SlidingBase:
         is a few µs and every call and attribute lookup in it shows."""
         lam, speed = self.lam, self.speed
         w2, w5 = state.w2, state.w5
-        ed2, ed5 = w2 - ref.w2, w5 - ref.w5
-        e2, e5 = state.th2 - ref.th2, state.th5 - ref.th5
+        m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
+        if self.predict:
+            # The state and reference one period on, when this torque starts acting (docs/model.md).
+            mw2, mw5 = w2, w5   # the disturbance observer works on the measured speeds
+            th2, th5, w2, w5, rth2, rth5, rw2, rw5 = ahead(self.dt, state, ref, self.flight2 - self.extra2,
+                                                           self.flight5 - self.extra5, m11, m12, m22, h2, h5)
+            ed2, ed5 = w2 - rw2, w5 - rw5
+            e2, e5 = th2 - rth2, th5 - rth5
+        else:
+            mw2, mw5 = w2, w5
+            ed2, ed5 = w2 - ref.w2, w5 - ref.w5
+            e2, e5 = state.th2 - ref.th2, state.th5 - ref.th5
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain
@@ -127,7 +143,6 @@ class _SlidingBase:
             self.sdot5 += alpha * ((s5 - self.prev_s5) / dt - self.sdot5)
         self.prev_s2, self.prev_s5 = s2, s5
         v2, v5 = ref.a2 - lam2 * ed2, ref.a5 - lam5 * ed5
-        m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
         p2 = p5 = 0.0
         if self.adaptive:
             # Adapt only inside the boundary layer (outside it the law is still reaching) and with
@@ -166,11 +181,13 @@ class _SlidingBase:
             if self.prev_w2 is not None:
                 # What neither the model nor the estimates explain.
                 dt, a = self.dt, self.applied
-                acc2, acc5 = (w2 - self.prev_w2) / dt, (w5 - self.prev_w5) / dt
+                acc2, acc5 = (mw2 - self.prev_w2) / dt, (mw5 - self.prev_w5) / dt
                 self.disturbance2 += self.dob_alpha * (a[2] - (m11 * acc2 + m12 * acc5 + h2 + p2) - self.disturbance2)
                 self.disturbance5 += self.dob_alpha * (a[3] - (m12 * acc2 + m22 * acc5 + h5 + p5) - self.disturbance5)
-            self.prev_w2, self.prev_w5 = w2, w5
+            self.prev_w2, self.prev_w5 = mw2, mw5
             p2, p5 = p2 + self.disturbance2, p5 + self.disturbance5
+        if self.predict:
+            self.extra2, self.extra5 = p2, p5   # the modelled torques beyond M·q̈ + h, for the next prediction
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5

@@ -1,0 +1,24 @@
+"""The one-step state predictor of the laws' `delay_compensation` (docs/model.md).
+
+The torque computed from the sample of SYNC k acts from SYNC k+1; until then the torque
+already in flight (last cycle's command, as sent) acts. Where that torque takes the robot
+is the state the new torque starts from: the laws control it instead of the measured one.
+"""
+from __future__ import annotations
+
+from ..model.dynamics import accelerations
+
+
+def ahead(dt, state, ref, flight2, flight5, m11, m12, m22, h2, h5):
+    """(th2, th5, w2, w5, th2_d, th5_d, w2_d, w5_d) one period after the sample.
+
+    The robot: the measured angles and estimated speeds carried over `dt` at the constant
+    acceleration the model gives the torques in flight (flight = the torque sent minus the
+    law's own modelled extras, friction and estimates), M and h at the measured state.
+    The reference: its second-order Taylor step (its jerk's dt³/6 is < 1e-6 rad at 10 ms).
+    """
+    a2, a5 = accelerations(m11, m12, m22, h2, h5, flight2, flight5)
+    half = 0.5 * dt
+    w2, w5, rw2, rw5, ra2, ra5 = state.w2, state.w5, ref.w2, ref.w5, ref.a2, ref.a5
+    return (state.th2 + dt * (w2 + half * a2), state.th5 + dt * (w5 + half * a5), w2 + dt * a2, w5 + dt * a5,
+            ref.th2 + dt * (rw2 + half * ra2), ref.th5 + dt * (rw5 + half * ra5), rw2 + dt * ra2, rw5 + dt * ra5)

@@ -199,6 +199,11 @@ def check_daemon_config(config: DaemonConfig) -> None:
         if gain > motors.torque_limit_nm:
             raise ConfigError(ctl_src, key, f"expected at most motors.torque_limit_nm ({motors.torque_limit_nm:g} "
                               f"N·m): a larger gain only saturates, got {gain:g}")
+    low, high = getattr(c, config.controller).stable_rate_hz
+    if not low <= rate <= high:
+        raise ConfigError(src, "loop.rate_hz", f"expected {low:g}..{high:g} Hz, the rates at which {ctl_src}'s "
+                          f"{config.controller} gains were shown to track ({config.controller}.stable_rate_hz, "
+                          f"benchmarks/bench_rates.py), got {rate:g}")
     nyquist = rate / 2
     for key, hz in (("estimator.velocity_bandwidth_hz", c.estimator.velocity_bandwidth_hz),
                     ("smc.sdot_filter_hz", c.smc.sdot_filter_hz), ("fsmc.sdot_filter_hz", c.fsmc.sdot_filter_hz)):

@@ -15,7 +15,8 @@ def ahead(dt, state, ref, flight2, flight5, m11, m12, m22, h2, h5):
     The robot: the measured angles and estimated speeds carried over `dt` at the constant
     acceleration the model gives the torques in flight (flight = the torque sent minus the
     law's own modelled extras, friction and estimates), M and h at the measured state.
-    The reference: its second-order Taylor step (its jerk's dt³/6 is < 1e-6 rad at 10 ms).
+    The reference: its second-order Taylor step (its jerk's dt³/6: 3e-5 rad, 8 µm at the tool, on
+    the 2× lemniscate at 10 ms).
     """
     a2, a5 = accelerations(m11, m12, m22, h2, h5, flight2, flight5)
     half = 0.5 * dt

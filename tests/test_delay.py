@@ -1,0 +1,209 @@
+"""Issue 12 §1 and §6: the one-step predictor (`delay_compensation`) and the loop rates the gains hold.
+
+The torque computed from the sample of SYNC k acts from SYNC k+1 (the simulator and the simulated
+drives both hold it back a period). With `delay_compensation` a law controls the state one period
+on; off, it is the paper's law bit for bit.
+"""
+import dataclasses
+import hashlib
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from fivebar_rt.config import CONFIG_DIR, ConfigError
+from fivebar_rt.control.base import JointReference, JointState
+from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers
+from fivebar_rt.control.predict import ahead
+from fivebar_rt.daemon_config import load_daemon_config
+from fivebar_rt.model import FiveBar, load_robot_config
+from fivebar_rt.replay import tracking_metrics
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
+
+from support import daemon_config_copy
+
+REPO = CONFIG_DIR.parent
+CLI = [sys.executable, "-m", "fivebar_rt.cli"]
+BEFORE = "922cbc4"   # main before the predictor
+ROBOT = load_robot_config(CONFIG_DIR / "robot.yaml")
+SHIPPED = load_controllers(CONFIG_DIR / "controllers.yaml")
+
+
+def predictor(controllers, on: bool, **changes):
+    return dataclasses.replace(controllers, **{
+        n: dataclasses.replace(getattr(controllers, n), delay_compensation=on, **changes.get(n, {}))
+        for n in CONTROLLER_NAMES})
+
+
+# The same cases, run by this tree with the predictor off and by the code before it (a subprocess on
+# `git archive BEFORE`): one sha256 per run of both torque columns.
+DIGEST = """
+import dataclasses, hashlib, sys
+import numpy as np
+from fivebar_rt.config import CONFIG_DIR
+from fivebar_rt.control.build import load_controllers
+from fivebar_rt.model import load_robot_config
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+base = load_controllers(sys.argv[1] + "/controllers.yaml")   # both trees: the gains of the old one
+off = {"delay_compensation": False} if hasattr(base.ctc, "delay_compensation") else {}
+robot = load_robot_config(sys.argv[1] + "/robot.yaml")
+for name, law, extra in CASES:
+    c = dataclasses.replace(base, **{n: dataclasses.replace(getattr(base, n), **off, **(extra if n == law else {}))
+                                     for n in ("ctc", "smc", "fsmc")})
+    run = simulate(robot, c, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
+    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
+    print(hashlib.sha256(tau.tobytes()).hexdigest())
+"""
+CASES = [("fig5-circle", "ctc", {}), ("fig5-circle", "smc", {}), ("fig5-circle", "fsmc", {}),
+         ("fig6-lemniscate-2x-dt5-mismatch-payload", "smc", {}),
+         ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {"disturbance_observer_hz": 20.0}),
+         ("fig4-line-dt2-mismatch", "ctc", {})]
+
+
+def digests(source: Path, config: Path, cwd: Path) -> list[str]:
+    code = f"CASES = {CASES!r}\n" + DIGEST
+    out = subprocess.run([sys.executable, "-c", code, str(config)], cwd=cwd, env={"PYTHONPATH": str(source), "PATH": "/usr/bin:/bin"},
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
+def test_off_gives_the_torques_of_the_code_before_the_predictor_bit_for_bit(tmp_path):
+    git = shutil.which("git")
+    if git is None or subprocess.run([git, "-C", str(REPO), "cat-file", "-e", f"{BEFORE}^{{commit}}"],
+                                     capture_output=True).returncode != 0:
+        pytest.skip(f"commit {BEFORE} (the code before the predictor) is not in this checkout")
+    before = tmp_path / "before"
+    before.mkdir()
+    archive = subprocess.run([git, "-C", str(REPO), "archive", BEFORE, "fivebar_rt", "config"], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(before)], input=archive.stdout, check=True)
+    old, new = digests(before, before / "config", tmp_path), digests(REPO, before / "config", tmp_path)
+    assert len(old) == len(CASES) and old == new
+    # ... and the predictor does change them: the comparison can fail
+    on = predictor(SHIPPED, True)
+    run = simulate(ROBOT, on, with_changes(named_scenario("fig5-circle"), duration_s=1.5), "fsmc", compiled=False)
+    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
+    assert hashlib.sha256(tau.tobytes()).hexdigest() != new[2]
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.01])
+def test_prediction_is_where_the_model_takes_the_robot_in_one_period(dt):
+    """Against an adaptive Runge–Kutta integration (scipy) of the model under the torque in flight."""
+    robot = FiveBar(ROBOT.robot)
+    th2, th5 = robot.inverse_kinematics(0.17, 0.36)
+    w2, w5, t2, t5 = 1.3, -0.8, 0.6, -0.4
+    state = JointState(th2, th5, w2, w5, robot.link_state(th2, th5))
+
+    def f(_t, y):
+        return [y[2], y[3], *robot.forward_dynamics(y[0], y[1], y[2], y[3], t2, t5)]
+
+    true = solve_ivp(f, (0.0, dt), [th2, th5, w2, w5], rtol=1e-12, atol=1e-14).y[:, -1]
+    m = robot.mass_and_bias_at(state.links, w2, w5)
+    got = ahead(dt, state, JointReference(), t2, t5, *m)[:4]
+    # a constant acceleration over the period: errors dt³·(jerk)/6 in the angle, dt²·(jerk)/2 in the speed
+    reach = (np.abs(np.array([w2, w5])).max() * dt)
+    assert np.abs(np.array(got[:2]) - true[:2]).max() < 0.02 * reach * dt * 30
+    assert np.abs(np.array(got[2:]) - true[2:]).max() < 30.0 * dt * dt * 30
+    # without the prediction the law would act on the sample, a whole period behind:
+    assert np.abs(np.array([th2, th5]) - true[:2]).max() > 50 * np.abs(np.array(got[:2]) - true[:2]).max()
+
+
+def test_the_reference_is_taken_one_period_on():
+    robot = FiveBar(ROBOT.robot)
+    scenario = named_scenario("fig4-lemniscate-2x")
+    dt = 0.01
+    trajectory = joint_trajectory(robot, TaskPath(scenario.path), dt)
+    now, later = trajectory.reference(1.0, JointReference()), trajectory.reference(1.0 + dt, JointReference())
+    state = JointState(0.0, 0.0, 0.0, 0.0, robot.link_state(*robot.inverse_kinematics(0.155, 0.37)))
+    got = ahead(dt, state, now, 0.0, 0.0, *robot.mass_and_bias_at(state.links, 0.0, 0.0))[4:]
+    want = (later.th2, later.th5, later.w2, later.w5)
+    assert max(abs(g - w) for g, w in zip(got[:2], want[:2])) < 5e-5       # rad: ≤ 15 µm at the tool
+    assert max(abs(g - w) for g, w in zip(got[2:], want[2:])) < 0.02 * max(abs(now.w2), abs(now.w5))
+    assert max(abs(now.th2 - later.th2), abs(now.th5 - later.th5)) > 1e-3  # the step is not trivial
+
+
+@pytest.mark.parametrize("law", CONTROLLER_NAMES)
+def test_at_10_ms_the_predictor_removes_the_limit_cycle(law):
+    """The issue's finding: at 10 ms every law limit-cycled at 5–8.5 mm; with the predictor, < 1 mm."""
+    scenario = with_changes(named_scenario("fig4-circle-mismatch"), dt_s=0.01)
+    off = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, False), scenario, law).data)
+    on = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True), scenario, law).data)
+    at_1ms = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True), named_scenario("fig4-circle-mismatch"), law).data)
+    assert off.converged_rms_mm > 2.0, off
+    assert on.converged_rms_mm < 1.0, on
+    assert on.chattering_nm_per_s < 2.0 * at_1ms.chattering_nm_per_s     # no limit cycle (issue 12's criterion)
+
+
+# --- §6: a rate the gains cannot hold is refused ----------------------------------------------
+def narrowed(tmp_path, rates, *replacements) -> Path:
+    """A daemon config whose fsmc gains claim `rates` (text of stable_rate_hz)."""
+    controllers = tmp_path / "controllers.yaml"
+    text = (CONFIG_DIR / "controllers.yaml").read_text()
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("fsmc:"))
+    for i in range(at, len(lines)):
+        if lines[i].strip().startswith("stable_rate_hz:"):
+            lines[i] = f"  stable_rate_hz: {rates}"
+            break
+    controllers.write_text("\n".join(lines) + "\n")
+    return daemon_config_copy(tmp_path, ("controllers: " + str(CONFIG_DIR / "controllers.yaml"),
+                                         f"controllers: {controllers}"), *replacements)
+
+
+def test_check_config_refuses_a_rate_outside_the_gains_range(tmp_path):
+    config = narrowed(tmp_path, "[250.0, 900.0]")
+    out = subprocess.run([*CLI, "check-config", str(config)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out
+    line = out.stderr.strip()
+    assert line.count("\n") == 0 and "Traceback" not in line
+    assert "loop.rate_hz" in line and "250..900 Hz" in line and "fsmc.stable_rate_hz" in line and "got 1000" in line
+    # inside the range it loads; an ill-ordered range is refused where it is written
+    assert load_daemon_config(narrowed(tmp_path, "[250.0, 1000.0]")).loop.rate_hz == 1000.0
+    with pytest.raises(ConfigError) as err:
+        load_daemon_config(narrowed(tmp_path, "[900.0, 250.0]"))
+    assert "fsmc.stable_rate_hz" in str(err.value) and "min ≤ max" in str(err.value)
+
+
+def test_run_refuses_a_rate_outside_the_range_at_start_up(tmp_path):
+    config = narrowed(tmp_path, "[250.0, 1000.0]")
+    out = subprocess.run([*CLI, "run", "--sim", "--config", str(config), "--rate", "200", "--duration", "3",
+                          "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out
+    assert "loop.rate_hz" in out.stderr and "250..1000 Hz" in out.stderr and "got 200" in out.stderr
+    assert "tracking" not in out.stdout and "FOLLOWING_ERROR" not in out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("rate", ["100", "200", "500"])
+def test_run_sim_at_a_low_rate_tracks_or_is_refused_at_start_up(tmp_path, rate):
+    """`run --sim --rate 100|200|500` with the shipped gains: RMS ≤ 1 mm or exit 2 before the drives
+    enable, never a FOLLOWING_ERROR as tracking begins. (overrun_streak raised: a busy test machine's
+    stalls are not what this is about.)"""
+    config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"))
+    cmd = [*CLI, "run", "--sim", "--config", str(config), "--rate", rate, "--duration", "3",
+           "--socket", str(tmp_path / "s.sock")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert "FOLLOWING_ERROR" not in out.stdout + out.stderr
+    if out.returncode == 2:      # refused: one line naming the key, nothing ran
+        assert "enabled" not in out.stdout and out.stderr.count("\n") == 1, out
+        assert "loop.rate_hz" in out.stderr or "safety.tpdo_missing_cycles" in out.stderr, out.stderr
+        return
+    assert out.returncode == 0, out
+    assert float(out.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0
+
+
+def test_the_predictor_lets_the_daemon_track_at_100_hz(tmp_path):
+    """At 100 Hz the shipped watchdog count is too long (refused above); with it at 2 cycles the
+    daemon tracks, where the paper's law (predictor off) stopped on FOLLOWING_ERROR (9.3 mm)."""
+    config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"),
+                                ("tpdo_missing_cycles: 3 ", "tpdo_missing_cycles: 2 "))
+    out = subprocess.run([*CLI, "run", "--sim", "--config", str(config), "--rate", "100", "--duration", "3",
+                          "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out
+    assert float(out.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0

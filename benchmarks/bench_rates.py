@@ -1,6 +1,7 @@
 """The loop rates each law's shipped gains hold on the daemon's path (issue 12 §6).
 
     .venv/bin/python benchmarks/bench_rates.py [--laws ctc,smc,fsmc] [--rates 100,125,...] [--predictor on|off|config]
+    .venv/bin/python benchmarks/bench_rates.py --cost [--samples 20000]   # the predictor's cost per step
 
 For each law and loop rate, the offline closed loop (`fivebar_rt.simulate`, dt = 1/rate, the
 one-period torque delay and encoder quantisation of the daemon) tracks config/fivebar.yaml's path
@@ -80,13 +81,51 @@ def sweep(controllers, robot, daemon, laws, rates):
     return table, ranges
 
 
+def cost(controllers, robot_config, samples):
+    """Control step µs (median, p99) per law with the predictor off and on, timed in the same rounds
+    (bench_control.py's method and inputs: the measured angles of a closed loop on fig4-circle-mismatch)."""
+    from bench_control import timed
+    from fivebar_rt.control.build import build_controller
+    from fivebar_rt.cycle import ControlStep
+    from fivebar_rt.model import FiveBar
+    from fivebar_rt.scenario import named_scenario
+    from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
+
+    robot, scenario = FiveBar(robot_config.robot), named_scenario("fig4-circle-mismatch")
+    rows = []
+    for law in CONTROLLER_NAMES:
+        for mode in ("off", "on"):
+            c = with_predictor(controllers, mode)
+            run = simulate(robot_config, c, scenario, law)
+            angles = list(zip(run.data["th2"].tolist(), run.data["th5"].tolist()))
+            step = ControlStep(robot, build_controller(law, robot, c, scenario.dt_s),
+                               joint_trajectory(robot, TaskPath(scenario.path), scenario.dt_s), scenario.dt_s,
+                               c.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
+
+            def one(i, step=step, angles=angles, cycles=len(angles)):
+                k = i % cycles
+                if k == 0:
+                    step.reset()
+                step.compute(k * 0.001, *angles[k])
+            rows.append((f"{law}, predictor {mode}", one))
+    results = timed(rows, samples, 5)
+    print("| control step | median (µs) | p99 (µs) |\n|---|---|---|")
+    for name, _ in rows:
+        print(f"| {name} | {results[name][0]:.2f} | {results[name][1]:.2f} |")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--laws", default=",".join(CONTROLLER_NAMES))
     parser.add_argument("--rates", default=",".join(str(r) for r in RATES))
     parser.add_argument("--predictor", choices=("config", "on", "off"), default="config",
                         help="delay_compensation as configured, or on/off for every law")
+    parser.add_argument("--cost", action="store_true", help="time the control step with the predictor off and on")
+    parser.add_argument("--samples", type=int, default=20000)
     args = parser.parse_args(argv)
+    if args.cost:
+        return cost(load_controllers(CONFIG_DIR / "controllers.yaml"), load_robot_config(CONFIG_DIR / "robot.yaml"),
+                    args.samples)
     daemon = load_daemon_config(CONFIG_DIR / "fivebar.yaml")
     controllers = with_predictor(load_controllers(CONFIG_DIR / "controllers.yaml"), args.predictor)
     robot = load_robot_config(CONFIG_DIR / "robot.yaml")

@@ -8,8 +8,8 @@ estimator:
 
 ctc:                     # computed torque, eq. 3–4
   lambda_per_s: 30.0     # double pole of the error dynamics
-  delay_compensation: true       # control the state one period on (docs/model.md); false: eq. 3–4 exactly
-  stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  delay_compensation: false      # true: control the state one period on (docs/model.md, docs/control-rates.md)
+  stable_rate_hz: [125.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   lambda_per_s: 30.0     # sliding-surface slope s = ė + λe
@@ -23,8 +23,8 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
                                  # overshoot at the end of an approach
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.0      # far from the path, approach at this joint speed
-  delay_compensation: true       # control the state one period on (docs/model.md); false: eq. 5–6 exactly
-  stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
+  stable_rate_hz: [175.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   lambda_per_s: 30.0
@@ -39,5 +39,5 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
                                  # overshoot at the end of an approach
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
-  delay_compensation: true       # control the state one period on (docs/model.md); false: the paper's FSMC exactly
-  stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
+  stable_rate_hz: [150.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

@@ -142,8 +142,8 @@ def test_at_10_ms_the_predictor_removes_the_limit_cycle(law):
 
 
 # --- §6: a rate the gains cannot hold is refused ----------------------------------------------
-def narrowed(tmp_path, rates, *replacements) -> Path:
-    """A daemon config whose fsmc gains claim `rates` (text of stable_rate_hz)."""
+def narrowed(tmp_path, rates, *replacements, predict: bool | None = None) -> Path:
+    """A daemon config whose fsmc gains claim `rates` (text of stable_rate_hz), `predict` its delay_compensation."""
     controllers = tmp_path / "controllers.yaml"
     text = (CONFIG_DIR / "controllers.yaml").read_text()
     lines = text.splitlines()
@@ -151,7 +151,8 @@ def narrowed(tmp_path, rates, *replacements) -> Path:
     for i in range(at, len(lines)):
         if lines[i].strip().startswith("stable_rate_hz:"):
             lines[i] = f"  stable_rate_hz: {rates}"
-            break
+        if lines[i].strip().startswith("delay_compensation:") and predict is not None:
+            lines[i] = f"  delay_compensation: {str(predict).lower()}"
     controllers.write_text("\n".join(lines) + "\n")
     return daemon_config_copy(tmp_path, ("controllers: " + str(CONFIG_DIR / "controllers.yaml"),
                                          f"controllers: {controllers}"), *replacements)
@@ -199,11 +200,16 @@ def test_run_sim_at_a_low_rate_tracks_or_is_refused_at_start_up(tmp_path, rate):
 
 
 def test_the_predictor_lets_the_daemon_track_at_100_hz(tmp_path):
-    """At 100 Hz the shipped watchdog count is too long (refused above); with it at 2 cycles the
-    daemon tracks, where the paper's law (predictor off) stopped on FOLLOWING_ERROR (9.3 mm)."""
-    config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"),
-                                ("tpdo_missing_cycles: 3 ", "tpdo_missing_cycles: 2 "))
-    out = subprocess.run([*CLI, "run", "--sim", "--config", str(config), "--rate", "100", "--duration", "3",
-                          "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out
-    assert float(out.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0
+    """At 100 Hz the shipped watchdog count is too long and the paper's FSMC (predictor off, shipped) is
+    refused by its range; with the watchdog at 2 cycles and the predictor on (range measured
+    [100, 4000] Hz, docs/control-rates.md) the daemon tracks, where the paper's law, let through,
+    stops on FOLLOWING_ERROR (9.3 mm) as tracking begins."""
+    fixes = (("overrun_streak: 5", "overrun_streak: 10000"), ("tpdo_missing_cycles: 3 ", "tpdo_missing_cycles: 2 "))
+    cmd = [*CLI, "run", "--sim", "--rate", "100", "--duration", "3", "--socket", str(tmp_path / "s.sock"), "--config"]
+    shipped = subprocess.run([*cmd, str(daemon_config_copy(tmp_path, *fixes))], capture_output=True, text=True,
+                             timeout=300)
+    assert shipped.returncode == 2 and "loop.rate_hz" in shipped.stderr and "150..4000 Hz" in shipped.stderr, shipped
+    on = subprocess.run([*cmd, str(narrowed(tmp_path, "[100.0, 4000.0]", *fixes, predict=True))], capture_output=True,
+                        text=True, timeout=300)
+    assert on.returncode == 0, on
+    assert float(on.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0

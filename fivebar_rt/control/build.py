@@ -31,7 +31,8 @@ def load_controllers(path: str | Path) -> ControllersConfig:
 def with_overrides(config: ControllersConfig, name: str, overrides: dict[str, str], source="--set"):
     """A copy with `key=value` overrides of one controller's gains (replay what-ifs)."""
     import dataclasses
-    section = dataclasses.asdict(getattr(config, name))
+    # as the YAML has them (lists, not tuples), so from_mapping checks the section as it would the file
+    section = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(getattr(config, name)).items()}
     for key, text in overrides.items():
         if key not in section:
             raise ConfigError(source, f"{name}.{key}", f"unknown gain (expected one of: {', '.join(section)})")

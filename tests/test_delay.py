@@ -93,9 +93,9 @@ def test_off_gives_the_torques_of_the_code_before_the_predictor_bit_for_bit(tmp_
     assert hashlib.sha256(tau.tobytes()).hexdigest() != new[2]
 
 
-@pytest.mark.parametrize("dt", [0.001, 0.01])
-def test_prediction_is_where_the_model_takes_the_robot_in_one_period(dt):
-    """Against an adaptive Runge–Kutta integration (scipy) of the model under the torque in flight."""
+def test_prediction_is_where_the_model_takes_the_robot_in_one_period():
+    """Against an adaptive Runge–Kutta integration (scipy) of the model under the torque in flight:
+    a constant acceleration over the period leaves errors of order dt³ in the angle and dt² in the speed."""
     robot = FiveBar(ROBOT.robot)
     th2, th5 = robot.inverse_kinematics(0.17, 0.36)
     w2, w5, t2, t5 = 1.3, -0.8, 0.6, -0.4
@@ -104,15 +104,16 @@ def test_prediction_is_where_the_model_takes_the_robot_in_one_period(dt):
     def f(_t, y):
         return [y[2], y[3], *robot.forward_dynamics(y[0], y[1], y[2], y[3], t2, t5)]
 
-    true = solve_ivp(f, (0.0, dt), [th2, th5, w2, w5], rtol=1e-12, atol=1e-14).y[:, -1]
-    m = robot.mass_and_bias_at(state.links, w2, w5)
-    got = ahead(dt, state, JointReference(), t2, t5, *m)[:4]
-    # a constant acceleration over the period: errors dt³·(jerk)/6 in the angle, dt²·(jerk)/2 in the speed
-    reach = (np.abs(np.array([w2, w5])).max() * dt)
-    assert np.abs(np.array(got[:2]) - true[:2]).max() < 0.02 * reach * dt * 30
-    assert np.abs(np.array(got[2:]) - true[2:]).max() < 30.0 * dt * dt * 30
-    # without the prediction the law would act on the sample, a whole period behind:
-    assert np.abs(np.array([th2, th5]) - true[:2]).max() > 50 * np.abs(np.array(got[:2]) - true[:2]).max()
+    errors = {}
+    for dt in (0.001, 0.01):
+        true = solve_ivp(f, (0.0, dt), [th2, th5, w2, w5], rtol=1e-12, atol=1e-14).y[:, -1]
+        got = np.array(ahead(dt, state, JointReference(), t2, t5, *robot.mass_and_bias_at(state.links, w2, w5))[:4])
+        errors[dt] = np.abs(got[:2] - true[:2]).max(), np.abs(got[2:] - true[2:]).max()
+        # the sample itself is a period behind: the prediction is > 500× nearer
+        assert np.abs(np.array([th2, th5]) - true[:2]).max() > 500 * errors[dt][0]
+    assert errors[0.01][0] / errors[0.001][0] > 500      # ≈ 1000: third order in dt
+    assert errors[0.01][1] / errors[0.001][1] > 50       # ≈ 100: second order
+    assert errors[0.001][0] < 1e-7 and errors[0.001][1] < 1e-3   # rad, rad/s at 1 ms
 
 
 def test_the_reference_is_taken_one_period_on():

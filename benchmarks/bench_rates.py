@@ -85,11 +85,13 @@ def cost(controllers, robot_config, samples):
     """Control step µs (median, p99) per law with the predictor off and on, timed in the same rounds
     (bench_control.py's method and inputs: the measured angles of a closed loop on fig4-circle-mismatch)."""
     from bench_control import timed
+
     from fivebar_rt.control.build import build_controller
     from fivebar_rt.cycle import ControlStep
     from fivebar_rt.model import FiveBar
     from fivebar_rt.scenario import named_scenario
-    from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
+    from fivebar_rt.trajectory import Path as TaskPath
+    from fivebar_rt.trajectory import joint_trajectory
 
     robot, scenario = FiveBar(robot_config.robot), named_scenario("fig4-circle-mismatch")
     rows = []
@@ -102,7 +104,9 @@ def cost(controllers, robot_config, samples):
                                joint_trajectory(robot, TaskPath(scenario.path), scenario.dt_s), scenario.dt_s,
                                c.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
 
-            def one(i, step=step, angles=angles, cycles=len(angles)):
+            cycles = len(angles)
+
+            def one(i, step=step, angles=angles, cycles=cycles):
                 k = i % cycles
                 if k == 0:
                     step.reset()

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from support import daemon_config_copy
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import JointReference, JointState
@@ -24,9 +25,8 @@ from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.replay import tracking_metrics
 from fivebar_rt.scenario import named_scenario, with_changes
 from fivebar_rt.simulate import simulate
-from fivebar_rt.trajectory import Path as TaskPath, joint_trajectory
-
-from support import daemon_config_copy
+from fivebar_rt.trajectory import Path as TaskPath
+from fivebar_rt.trajectory import joint_trajectory
 
 REPO = CONFIG_DIR.parent
 CLI = [sys.executable, "-m", "fivebar_rt.cli"]

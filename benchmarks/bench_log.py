@@ -30,6 +30,7 @@ import math
 import os
 import platform
 import socket
+import subprocess
 import sys
 import tempfile
 import time
@@ -634,21 +635,32 @@ def bench_daemon(args) -> dict:
     directory = Path(args.out or tempfile.mkdtemp(prefix="bench_log_daemon_"))
     rounds = []
     for k in range(2 * args.rounds):
-        logging = k % 2 == 1
-        log = None
+        # --live: every round logs; the "on" rounds also serve the live view to a subscribed client
+        logging = k % 2 == 1 or args.live
+        live = args.live and k % 2 == 1
+        log = client = None
         if logging:   # as `run` does: the logger is not pinned with the loop, and runs SCHED_OTHER
+            settings = config.log.writer_settings() | ({"live_port": 0} if live else {})
             log = LogWriter(directory / f"round{k}.mcap", config, {}, config.loop.rate_hz,
                             linkage=(robot.geometry, robot.assembly), cpu_affinity=range(os.cpu_count()),
-                            **config.log.writer_settings())
+                            **settings)
             log.start()
+            if live:
+                client = subprocess.Popen([sys.executable, __file__, "live-client", log.live_url],
+                                          stdout=subprocess.PIPE, text=True)
+                client.stdout.readline()   # "subscribed": the view is sending before the round starts
         try:
             daemon, outcome = daemon_case(config, args.seconds, True, log=log)
         finally:
+            if client is not None:
+                client.terminate()
+                client.wait(30)
             if log is not None:
                 log.close()
         s = daemon.stats.summary()
-        row = {"logging": logging, "ended": outcome.reason, "cycles": s["cycles"],
+        row = {"logging": logging, "live": live, "ended": outcome.reason, "cycles": s["cycles"],
                "wake_late_us": {q: round(s["wake_late"][q] / 1e3, 1) for q in ("median", "p99", "p999", "max")},
+               "compute_us": {q: round(s["compute"][q] / 1e3, 1) for q in ("median", "p99")},
                "missed_deadlines": daemon.clock.missed}
         if logging:
             size = sum(p.stat().st_size for p in log.paths)
@@ -659,14 +671,18 @@ def bench_daemon(args) -> dict:
                 for p in log.paths:
                     p.unlink()
         rounds.append(row)
-        print(f"round {k}: logging {'on ' if logging else 'off'} wake p99 {row['wake_late_us']['p99']} µs"
+        print(f"round {k}: logging {'on ' if logging else 'off'}{' + live view' if live else ''} "
+              f"wake p99 {row['wake_late_us']['p99']} µs, compute median {row['compute_us']['median']} µs"
               + (f", hand-off p99 {row['log_handoff_us']['p99']} µs, dropped {row['dropped']}" if logging else ""),
               file=sys.stderr)
     p99 = [r["wake_late_us"]["p99"] for r in rounds]
     on_off = [p99[k + 1] - p99[k] for k in range(0, len(p99), 2)]
     off_off = [p99[k + 2] - p99[k] for k in range(0, len(p99) - 2, 2)]
     handoff = [r["log_handoff_us"]["p99"] for r in rounds if r["logging"]]
+    compute = [r["compute_us"]["median"] for r in rounds]
     return {"seconds_per_round": args.seconds, "pairs": args.rounds, "applied": applied,
+            "compared": "live view on vs off (logging in every round)" if args.live else "logging on vs off",
+            "compute_median_on_minus_off_us": [round(compute[k + 1] - compute[k], 1) for k in range(0, len(compute), 2)],
             "p99_on_minus_off_us": on_off, "median_on_minus_off_us": round(float(np.median(on_off)), 1),
             "p99_off_minus_off_us (A/A)": off_off,
             "median_off_minus_off_us (A/A)": round(float(np.median(off_off)), 1) if off_off else None,
@@ -674,9 +690,34 @@ def bench_daemon(args) -> dict:
             "dropped_total": sum(r.get("dropped", 0) for r in rounds), "rounds": rounds}
 
 
+def live_client(url: str) -> int:
+    """A Foxglove-protocol client subscribed to every channel, discarding what it gets (until SIGTERM)."""
+    import asyncio
+
+    import websockets
+
+    async def watch():
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+            channels = []
+            while len(channels) < 3:
+                message = json.loads(await ws.recv())
+                if message["op"] == "advertise":
+                    channels += message["channels"]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": c["id"]} for i, c in enumerate(channels)]}))
+            print("subscribed", flush=True)
+            while True:
+                await ws.recv()
+    asyncio.run(watch())
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["encoding", "rt", "cold", "fast", "read", "wake", "daemon", "all"])
+    p.add_argument("what", choices=["encoding", "rt", "cold", "fast", "read", "wake", "daemon", "all", "live-client"])
+    p.add_argument("url", nargs="?", help="live-client: the live view's ws:// URL")
+    p.add_argument("--live", action="store_true",
+                   help="daemon: compare the live view on (a client subscribed to every channel) against off")
     p.add_argument("--seconds", type=float, default=None, help="run length (encoding: 60, rt: 60, wake: 120, daemon: 30 per round)")
     p.add_argument("--minutes", type=float, default=10.0, help="fast, read: minutes of records")
     p.add_argument("--speed", type=float, default=5.0, help="fast: multiple of real time")
@@ -691,6 +732,8 @@ def main(argv=None) -> int:
     p.add_argument("--keep", action="store_true", help="keep the rt/fast files")
     p.add_argument("--json", help="also write the results to this file")
     args = p.parse_args(argv)
+    if args.what == "live-client":
+        return live_client(args.url)
     header = {"command": " ".join([Path(sys.executable).name, *sys.argv]),
               "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
               "host": socket.gethostname(), "cpus": os.cpu_count(), "machine": platform.platform(),

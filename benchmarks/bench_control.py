@@ -41,6 +41,25 @@ DOC = Path(__file__).resolve().parent.parent / "docs" / "performance.md"
 SIM_SECTION = "## Offline simulation speed"     # bench_sim.py's part of the page, kept as it is
 
 
+
+def replayed_step(robot_config, controllers, scenario, name):
+    """`one(i)`: law `name`'s control step on cycle i of the measured angles of its own closed loop on
+    `scenario` (on the path, estimates learning), rewound at the end of the run."""
+    robot = FiveBar(robot_config.robot)
+    run = simulate(robot_config, controllers, scenario, name, compiled=False)   # no numba here
+    angles = list(zip(run.data["th2"].tolist(), run.data["th5"].tolist()))
+    law = build_controller(name, robot, controllers, scenario.dt_s)
+    step = ControlStep(robot, law, joint_trajectory(robot, TaskPath(scenario.path), scenario.dt_s), scenario.dt_s,
+                       controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
+    cycles = len(angles)
+
+    def one(i):
+        k = i % cycles
+        if k == 0:
+            step.reset()
+        step.compute(k * 0.001, *angles[k])
+    return one
+
 def timed(rows, samples, rounds):
     """{name: (median, p99) µs per call} of each (name, fn) row, `fn(i)` called `samples` times in
     `rounds` rounds over all rows."""
@@ -100,20 +119,8 @@ def main(argv=None):
         ("part: mass matrix and bias", lambda i: robot.mass_and_bias_at(links, 0.3, -0.2)),
     ]
     for name in ("ctc", "smc", "fsmc"):
-        run = simulate(robot_config, controllers, scenario, name, compiled=False)   # no numba here
-        angles = list(zip(run.data["th2"].tolist(), run.data["th5"].tolist()))
-        law = build_controller(name, robot, controllers, scenario.dt_s)
-        step = ControlStep(robot, law, joint_trajectory(robot, path, scenario.dt_s), scenario.dt_s,
-                           controllers.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
-
-        cycles = len(angles)
-
-        def one(i, step=step, angles=angles, cycles=cycles):
-            k = i % cycles
-            if k == 0:
-                step.reset()
-            step.compute(k * 0.001, *angles[k])
-        rows.append((f"control step, {name} (estimate + reference + law + limits)", one))
+        rows.append((f"control step, {name} (estimate + reference + law + limits)",
+                     replayed_step(robot_config, controllers, scenario, name)))
     results = timed(rows, args.samples, args.rounds)
     rows = [(what, *results[what]) for what, _ in rows]
 

@@ -84,33 +84,15 @@ def sweep(controllers, robot, daemon, laws, rates):
 def cost(controllers, robot_config, samples):
     """Control step µs (median, p99) per law with the predictor off and on, timed in the same rounds
     (bench_control.py's method and inputs: the measured angles of a closed loop on fig4-circle-mismatch)."""
-    from bench_control import timed
+    from bench_control import replayed_step, timed
 
-    from fivebar_rt.control.build import build_controller
-    from fivebar_rt.cycle import ControlStep
-    from fivebar_rt.model import FiveBar
     from fivebar_rt.scenario import named_scenario
-    from fivebar_rt.trajectory import Path as TaskPath
-    from fivebar_rt.trajectory import joint_trajectory
 
-    robot, scenario = FiveBar(robot_config.robot), named_scenario("fig4-circle-mismatch")
+    scenario = named_scenario("fig4-circle-mismatch")
     rows = []
     for law in CONTROLLER_NAMES:
         for mode in ("off", "on"):
-            c = with_predictor(controllers, mode)
-            run = simulate(robot_config, c, scenario, law)
-            angles = list(zip(run.data["th2"].tolist(), run.data["th5"].tolist()))
-            step = ControlStep(robot, build_controller(law, robot, c, scenario.dt_s),
-                               joint_trajectory(robot, TaskPath(scenario.path), scenario.dt_s), scenario.dt_s,
-                               c.estimator.velocity_bandwidth_hz, robot_config.motors.torque_limit_nm)
-
-            cycles = len(angles)
-
-            def one(i, step=step, angles=angles, cycles=cycles):
-                k = i % cycles
-                if k == 0:
-                    step.reset()
-                step.compute(k * 0.001, *angles[k])
+            one = replayed_step(robot_config, with_predictor(controllers, mode), scenario, law)
             rows.append((f"{law}, predictor {mode}", one))
     results = timed(rows, samples, 5)
     print("| control step | median (µs) | p99 (µs) |\n|---|---|---|")

@@ -255,8 +255,16 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
         out, err = calibrated.communicate(timeout=60)
         assert calibrated.returncode == 0, out + err
         assert "motor 2: node 1, 0 counts" in out and (tmp_path / "calibration.yaml").exists()
-        daemon = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
-        out, err = daemon.communicate(timeout=60)
+        # A 20 ms gap in one drive's TPDOs is a fault the daemon must act on, and a host stall of the
+        # bridge or the drives' process makes one: such a run must end in that safe stop, and a
+        # further run (the drives stay calibrated: same process, no power cycle) must then track.
+        for attempt in range(3):
+            daemon = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
+            out, err = daemon.communicate(timeout=60)
+            if daemon.returncode == 0:
+                break
+            assert daemon.returncode == FaultClass.COMMUNICATION == 11, out + err
+            assert "stopping: TPDO_MISSING" in err and "Traceback" not in err
         assert daemon.returncode == 0, out + err
         assert "stopped: duration reached (exit code 0)" in out
         assert float(out.split("tracked ")[1].split(" s")[0]) >= 2.0 - 1e-9

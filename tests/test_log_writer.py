@@ -338,3 +338,21 @@ def test_flags_survive_round_trip(tmp_path):
     from fivebar_rt.log import phase_of
 
     assert list(phase_of(got)) == [0, Phase.TRACK, Phase.STOP, 0]
+
+
+def test_a_failed_rotation_leaves_the_sink_failed_and_the_parts_before_it_intact(tmp_path):
+    # The part after next cannot be created (a directory holds its name): that rotation is a LogError naming
+    # the file, and so is every record after it, never an AttributeError or a part written past the gap.
+    path = tmp_path / "sim.mcap"
+    (tmp_path / "sim.002.mcap").mkdir()
+    rows = make_rows(2100, seed=3)
+    w = DirectLogWriter(path, CONFIG, {}, 1000.0, rotate_s=1.0).start()
+    assert write_all(w, rows[:2000]) == 2000          # cycles 0..1999: parts 0 and 1
+    for row in rows[2000:2003]:                       # t = 2.0 s rotates into sim.002.mcap
+        with pytest.raises(LogError, match="sim.002.mcap"):
+            w.write_cycle(row)
+    w.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sim.001.mcap", "sim.002.mcap", "sim.mcap"]
+    (tmp_path / "sim.002.mcap").rmdir()
+    log = read_log(path, all_parts=True, strict=True)
+    assert_rows_equal(log.cycles, rows[:2000])

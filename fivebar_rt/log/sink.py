@@ -221,20 +221,25 @@ class McapSink:
                 k += 1
         self._open_part()
 
-    def _open_part(self) -> None:
+    def _not_open(self) -> LogError:
+        return LogError(f"{part_path(self.base, max(self.part, 0))}: no log part is open "
+                        "(not opened yet, closed, or a rotation failed)")
+
+    def _open_part(self) -> tuple[Writer, BinaryIO]:
+        """Start the next part: its writer and file (self._writer, self._file)."""
         from mcap.writer import CompressionType, Writer
 
         self.part += 1
         path = part_path(self.base, self.part)
         try:
-            self._file = open(path, "wb" if self.overwrite or self.part > 0 else "xb")
+            f = self._file = open(path, "wb" if self.overwrite or self.part > 0 else "xb")
         except OSError as exc:
             raise LogError(f"{path}: cannot create log file ({exc.strerror or exc})") from None
         self.paths.append(path)
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[self.settings.compression]
         # Chunks are cut here (_add), not by the mcap writer, so the sink knows which cycles are on disk.
-        w = Writer(self._file, chunk_size=1 << 62, compression=compression)
+        w = Writer(f, chunk_size=1 << 62, compression=compression)
         w.start(profile="", library=f"fivebar_rt/{__version__}")
         sid = w.register_schema(CYCLE_SCHEMA_NAME, "ros2msg", CYCLE_SCHEMA.encode())
         self.cycle_channel = w.register_channel(CYCLE_TOPIC, "cdr", sid)
@@ -265,7 +270,7 @@ class McapSink:
         w.add_attachment(create_time=now, log_time=now, name="config.yaml",
                          media_type="application/yaml", data=self.config_yaml)
         self._writer = w
-        self._file.flush()
+        f.flush()
         self._part_cycles = 0
         self._part_events = 0
         self._part_first: tuple[int, float] | None = None  # (cycle, t)
@@ -276,10 +281,12 @@ class McapSink:
         self._dirty = False
         self._chunk_bytes = 0
         self._rotate_due = False
+        return w, f
 
     def _close_part(self, reason: str, dropped: int) -> None:
         w, self._writer = self._writer, None
-        if w is None:
+        f = self._file
+        if w is None or f is None:   # f is set whenever w is: open() and a rotation set both
             return
         w.flush()
         self.durable_cycles = self.cycles_total
@@ -297,14 +304,14 @@ class McapSink:
             "end_time_unix_ns": str(time.time_ns()),
         })
         w.finish()
-        self._sync()
-        self._file.close()
+        self._sync(f)
+        f.close()
         self._file = None
 
-    def _sync(self) -> None:
-        self._file.flush()
+    def _sync(self, f: BinaryIO) -> None:
+        f.flush()
         if self.settings.fsync:
-            os.fsync(self._file.fileno())
+            os.fsync(f.fileno())
 
     # -- records
     def _log_time(self, t: float, cycle: int) -> int:
@@ -323,24 +330,27 @@ class McapSink:
         return max(ns, 0)
 
     def cycle(self, data: bytes, cycle: int, t: float, dropped: int = 0) -> None:
+        w, f = self._writer, self._file
+        if w is None or f is None:
+            raise self._not_open()
         limit = self.settings.rotate_mb
-        if limit is not None and not (self._part_cycles & 255) and self._file.tell() >= limit * 1e6:
+        if limit is not None and not (self._part_cycles & 255) and f.tell() >= limit * 1e6:
             self._rotate_due = True  # the file grows a chunk at a time: look every 256 records
         if self._part_first is not None and (
             self._rotate_due or (self.settings.rotate_s is not None and self._part_t0 is not None
                                  and t - self._part_t0 >= self.settings.rotate_s)
         ):
             self._close_part("rotated", dropped)
-            self._open_part()
+            w, f = self._open_part()
             if self.settings.keep_mb is not None:
-                self._trim(cycle, t)
+                self._trim(cycle, t, self.settings.keep_mb, f)
         ns = self._log_time(t, cycle)
-        self._writer.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
+        w.add_message(self.cycle_channel, ns, data, ns, cycle & 0xFFFFFFFF)
         self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
         if self.live is not None:
             self.live.cycle(data, cycle, ns)
-        if self._scene_every and cycle % self._scene_every == 0:
-            self._scene(data, ns)
+        if self.linkage is not None and cycle % self._scene_every == 0:   # _scene_every > 0 with a linkage
+            self._scene(w, self.linkage, data, ns)
         if self._part_first is None:
             self._part_first = (cycle, t)
         if self._part_t0 is None and math.isfinite(t):
@@ -350,12 +360,12 @@ class McapSink:
         self.cycles_total += 1
         self._dirty = True
         if self._chunk_bytes > self.settings.chunk_kib * 1024:
-            self._flush_chunk()
+            self._flush_chunk(w)
 
-    def _trim(self, cycle: int, t: float) -> None:
+    def _trim(self, cycle: int, t: float, keep_mb: float, f: BinaryIO) -> None:
         """Delete the oldest finished parts of this run while all its parts use more than keep_mb;
-        the part being written is never deleted. Each deletion is an `info` event in the new part."""
-        limit = self.settings.keep_mb * 1e6
+        the part being written (just opened) is never deleted. Each deletion is an `info` event in it."""
+        limit = keep_mb * 1e6
         finished = [p for p in self.paths[:-1] if p not in self.deleted]
         sizes = {}
         for p in finished:
@@ -363,7 +373,7 @@ class McapSink:
                 sizes[p] = p.stat().st_size
             except FileNotFoundError:   # removed by someone else: it no longer uses the disk
                 self.deleted.append(p)
-        total = sum(sizes.values()) + self._file.tell()
+        total = sum(sizes.values()) + f.tell()
         for p in finished:
             if total <= limit:
                 break
@@ -378,30 +388,33 @@ class McapSink:
                 continue
             total -= sizes[p]
             self.deleted.append(p)
-            self.event(cycle, t, "info", f"{p}: deleted, {sizes[p]} bytes (log.keep_mb = {self.settings.keep_mb:g} MB:"
+            self.event(cycle, t, "info", f"{p}: deleted, {sizes[p]} bytes (log.keep_mb = {keep_mb:g} MB:"
                        f" the run's parts use {total} bytes now)", sizes[p])
 
-    def _flush_chunk(self) -> None:
+    def _flush_chunk(self, w: Writer) -> None:
         """Write the chunk in progress and hand it to the OS: from here on its cycles survive a kill."""
-        self._writer.flush()
+        w.flush()
         self.durable_cycles = self.cycles_total
         self._chunk_bytes = 0
 
-    def _scene(self, data: bytes, ns: int) -> None:
+    def _scene(self, w: Writer, linkage: tuple[Geometry, int], data: bytes, ns: int) -> None:
         th2, th5, x_ref, y_ref = _SCENE_FIELDS.unpack_from(data, 0)
-        points = linkage_points(*self.linkage, th2, th5)
+        points = linkage_points(*linkage, th2, th5)
         if points is not None:
             scene = scene_update(ns, points, x_ref, y_ref)
-            self._writer.add_message(self.scene_channel, ns, scene, ns, self._scenes & 0xFFFFFFFF)
+            w.add_message(self.scene_channel, ns, scene, ns, self._scenes & 0xFFFFFFFF)
             self._chunk_bytes += _MESSAGE_OVERHEAD + len(scene)
             if self.live is not None:
                 self.live.scene(scene, ns)
             self._scenes += 1
 
     def event(self, cycle: int, t: float, kind: str, text: str, code: int = 0) -> None:
+        w = self._writer
+        if w is None:
+            raise self._not_open()
         ns = self._log_time(t, cycle)
         data = encode_event(cycle, t, kind, text, code)
-        self._writer.add_message(self.event_channel, ns, data, ns, self.events_total & 0xFFFFFFFF)
+        w.add_message(self.event_channel, ns, data, ns, self.events_total & 0xFFFFFFFF)
         if self.live is not None:
             self.live.event(data, ns)
         self._part_events += 1
@@ -409,19 +422,20 @@ class McapSink:
         self._dirty = True
         self._chunk_bytes += _MESSAGE_OVERHEAD + len(data)
         if self._chunk_bytes > self.settings.chunk_kib * 1024:
-            self._flush_chunk()
+            self._flush_chunk(w)
 
     def maybe_flush(self, now: float) -> None:
         """Write the chunk in progress if the flush interval has passed; the
         size limit for rotation is checked here (the file grows by chunks)."""
         if now >= self._next_flush:
             self._next_flush = now + self.settings.flush_interval_s
-            if self._dirty and self._writer is not None:
-                self._flush_chunk()
-                self._sync()
+            w, f = self._writer, self._file
+            if self._dirty and w is not None and f is not None:
+                self._flush_chunk(w)
+                self._sync(f)
                 self._dirty = False
                 limit = self.settings.rotate_mb
-                if limit is not None and self._file.tell() >= limit * 1e6:
+                if limit is not None and f.tell() >= limit * 1e6:
                     self._rotate_due = True
 
     def close(self, reason: str = "closed", dropped: int = 0) -> None:

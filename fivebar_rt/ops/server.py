@@ -336,9 +336,8 @@ class ControlServer:
         for client in list(self._clients.values()):
             self._drop(client)
         self._pending.clear()
-        if self._listener is not None:
+        if self._listener.fileno() != -1:      # a closed socket's fileno() is -1
             self._listener.close()
-            self._listener = None
             self._poller.close()
             try:
                 if os.stat(self.path).st_ino == self._inode:

@@ -134,8 +134,8 @@ class DriveProfile:
     # derived in __post_init__ / load_profile
     eds_path: Path = field(init=False, default=Path())
     source: str = field(init=False, default="")
-    rpdo_layout: PdoLayout = field(init=False, default=None)
-    tpdo_layout: PdoLayout = field(init=False, default=None)
+    rpdo_layout: PdoLayout = field(init=False)
+    tpdo_layout: PdoLayout = field(init=False)
 
     def __post_init__(self):
         object.__setattr__(self, "rpdo_layout", PdoLayout.of(self.pdo.rpdo.entries))

@@ -159,7 +159,7 @@ class Path:
     def _min_jerk(self, t):
         c = self.config
         (x0, y0), (x1, y1) = c.start_m, c.end_m
-        T = self.duration_s
+        T = c.period_s / c.speed   # duration_s, never None for this kind
         u = min(max(t / T, 0.0), 1.0)
         shape = u ** 3 * (10 - 15 * u + 6 * u * u)
         dshape = 30 * u * u * (1 - u) ** 2 / T if 0.0 < u < 1.0 else 0.0

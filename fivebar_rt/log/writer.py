@@ -107,7 +107,7 @@ class LogWriter:
         self._pack = CYCLE_STRUCT.pack_into
         self._error: str | None = None
         self._hdr = _dummy_header()  # so that write_cycle before start() reaches _drop()
-        self._buf: memoryview | None = None
+        self._buf = _NO_RING         # never packed into: _cap < 0 sends every record to _drop() first
 
     # -- lifecycle
     def start(self) -> LogWriter:
@@ -127,6 +127,7 @@ class LogWriter:
                            f"{exc.strerror or exc}") from None
         self._shm = shm
         buf = shm.buf
+        assert buf is not None   # typeshed's Optional: None only after shm.close()
         step = 1 << 20
         for off in range(0, size, step):  # touch every page now, not in the loop
             n = min(step, size - off)
@@ -148,24 +149,25 @@ class LogWriter:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([_PACKAGE_ROOT, *filter(None, [env.get("PYTHONPATH")])])
         try:
-            self._proc = subprocess.Popen(
+            proc = self._proc = subprocess.Popen(
                 [sys.executable, "-c", "from fivebar_rt.log.logger import main; main()"],
                 stdin=subprocess.PIPE, env=env, start_new_session=True, close_fds=True)
-            self._proc.stdin.write(pickle.dumps(params))
-            self._proc.stdin.close()
+            assert proc.stdin is not None   # stdin=PIPE
+            proc.stdin.write(pickle.dumps(params))
+            proc.stdin.close()
         except OSError as exc:
             self._teardown(kill=True)
             raise LogError(f"{self.path}: cannot start the logger process ({exc})") from None
         deadline = time.monotonic() + self.start_timeout_s
         while self._hdr[STATE] == STARTING:
-            if self._proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is not None or time.monotonic() > deadline:
                 break
             time.sleep(0.002)
         state = self._hdr[STATE]
         if state != RUNNING:
             err = self._read_error() or (
-                f"logger process did not start (exit code {self._proc.returncode})"
-                if self._proc.poll() is not None else f"logger process not ready after {self.start_timeout_s} s")
+                f"logger process did not start (exit code {proc.returncode})"
+                if proc.poll() is not None else f"logger process not ready after {self.start_timeout_s} s")
             self._teardown(kill=True)
             raise LogError(err if err.startswith(str(self.path)) else f"{self.path}: {err}")
         self._cap = self._capacity
@@ -248,10 +250,11 @@ class LogWriter:
         return True
 
     def _wait_for_space(self, n: int) -> None:
-        if self._cap < 0:
+        proc = self._proc
+        if self._cap < 0 or proc is None:   # _cap >= 0 only between start() and close(): proc is set then
             raise LogError(f"{self.path}: writer is {'closed' if self._closed else 'not started'}")
         while self._w + n - self._hdr[R] > self._cap:
-            if self._hdr[STATE] != RUNNING or self._proc.poll() is not None:
+            if self._hdr[STATE] != RUNNING or proc.poll() is not None:
                 raise LogError(f"{self.path}: logger process stopped: {self._read_error() or 'no reason given'}")
             time.sleep(0.0005)
 
@@ -281,8 +284,9 @@ class LogWriter:
 
     def healthy(self) -> bool:
         """True while the logger process runs (poll it at a low rate, not per cycle)."""
-        return (self._shm is not None and not self._closed and self._failure is None
-                and self._hdr[STATE] == RUNNING and self._proc.poll() is None)
+        proc = self._proc
+        return (self._shm is not None and proc is not None and not self._closed and self._failure is None
+                and self._hdr[STATE] == RUNNING and proc.poll() is None)
 
     def check(self) -> str | None:
         """None while the logger runs; the first call after it died or failed (disk full, file
@@ -290,9 +294,10 @@ class LogWriter:
 
         Non-blocking (a waitpid with WNOHANG and two header reads, a few µs): call it from the loop
         at a low cadence (the daemon: every 100 ms), never per cycle."""
-        if self._failure is not None or self._shm is None or self._closed:
+        proc = self._proc
+        if self._failure is not None or self._shm is None or proc is None or self._closed:
             return None
-        code = self._proc.poll()
+        code = proc.poll()
         if code is None and self._hdr[STATE] == RUNNING:
             return None
         reason = self._read_error()
@@ -304,7 +309,7 @@ class LogWriter:
                     how = f"killed by signal {-code}"
             else:
                 how = f"exited with code {code}" if code is not None else "stopped writing"
-            reason = f"{self.path}: logger process (pid {self._proc.pid}) {how}"
+            reason = f"{self.path}: logger process (pid {proc.pid}) {how}"
         self._failure = reason
         self._cap = 0   # the slow path of write_cycle/event: each record dropped and counted
         return reason
@@ -358,10 +363,11 @@ class LogWriter:
             return
         self._closed = True
         self._cap = -1
-        if self._shm is None:
+        proc = self._proc
+        if self._shm is None or proc is None:   # not started, or start() failed before the logger existed
+            self._teardown()
             return
         self._hdr[CLOSED] = 1
-        proc = self._proc
         problem = None
         try:
             proc.wait(timeout)
@@ -404,7 +410,7 @@ class LogWriter:
             self._part = int(self._hdr[PART])
             self._hdr.release()
             self._hdr = _dummy_header()
-            self._buf = None
+            self._buf = _NO_RING   # the ring's memoryview released: shm.close() needs no export left
             self._shm.close()
             try:
                 self._shm.unlink()
@@ -416,6 +422,9 @@ class LogWriter:
 
 def _dummy_header():
     return memoryview(bytearray(HEADER_BYTES)).cast("Q")
+
+
+_NO_RING = memoryview(b"")   # the ring's place before start() and after close()
 
 
 def _close_at_exit(ref) -> None:

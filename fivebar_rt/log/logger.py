@@ -83,8 +83,7 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
         set_error(buf, hdr, str(exc))
         hdr[STATE] = FAILED
         return
-    if settings.live_port is not None:
-        _start_live_view(sink, settings, params["rate_hz"], hdr)
+    _start_live_view(sink, settings, params["rate_hz"], hdr)
     hdr[STATE] = RUNNING
     cap = params["capacity"]
     parent = params["parent_pid"]
@@ -157,11 +156,15 @@ def _run_logger(buf, hdr, params: dict, term: list) -> None:
 
 
 def _start_live_view(sink: McapSink, settings: LogSettings, rate_hz: float, hdr) -> None:
-    """Serve the live view from this process; one that cannot start is an event, not a failed log."""
+    """Serve the live view from this process if log.live_port is set; one that cannot start is an event,
+    not a failed log."""
+    port = settings.live_port
+    if port is None:
+        return
     from .live import LiveView, LiveViewError
     try:
-        sink.live = LiveView(settings.live_host, settings.live_port, settings.live_hz, rate_hz)
+        live = sink.live = LiveView(settings.live_host, port, settings.live_hz, rate_hz)
     except LiveViewError as exc:
         sink.event(0, float("nan"), "info", f"live view not started: {exc}", 0)
         return
-    hdr[LIVE_PORT] = sink.live.port
+    hdr[LIVE_PORT] = live.port

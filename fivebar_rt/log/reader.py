@@ -510,14 +510,14 @@ class LogReader:
         })
         keep = dtype.names if self.fields is None else self.fields
         self._missing = [f for f in keep if f not in dtype.names]
-        keep = [f for f in keep if f in dtype.names]
-        self._out_dtype = np.dtype([(f, dtype.fields[f][0]) for f in keep])
+        self._keep = tuple(f for f in keep if f in dtype.names)
+        self._out_dtype = np.dtype([(f, dtype.fields[f][0]) for f in self._keep])
 
     def _select(self, payload: np.ndarray) -> np.ndarray:
         """Raw payload rows (void) -> the structured rows to keep."""
         rows = payload.view(self._cycle_dtype)
         out = np.empty(len(rows), dtype=self._out_dtype)  # packed: same dtype whatever the path
-        for f in self._out_dtype.names:
+        for f in self._keep:
             out[f] = rows[f]
         return out
 
@@ -576,7 +576,7 @@ class LogReader:
         self._cycle_parts = []
         rep.cycles = len(cycles)
         rep.events = len(self._events)
-        names = cycles.dtype.names
+        names = cycles.dtype.names or ()   # a structured dtype's: numpy types them None for a plain one
         if rep.cycles and "t" in names:
             rep.t_first, rep.t_last = _t_span(cycles["t"])
         if rep.cycles > 1 and "cycle" in names:
@@ -657,8 +657,9 @@ def _join(logs: list[Log]) -> Log:
     if len(dtypes) != 1:
         raise LogError(f"{first.paths[0]}: parts have different cycle records; read them one by one")
     cycles = np.concatenate([log.cycles for log in logs])
+    names = cycles.dtype.names or ()   # a structured dtype's: numpy types them None for a plain one
     for a, b in zip(logs, logs[1:]):
-        if len(a.cycles) and len(b.cycles) and "cycle" in cycles.dtype.names:
+        if len(a.cycles) and len(b.cycles) and "cycle" in names:
             if int(b.cycles["cycle"][0]) != int(a.cycles["cycle"][-1]) + 1:
                 problems.append(f"{b.paths[0]} starts at cycle {int(b.cycles['cycle'][0])}, "
                                 f"previous part ended at {int(a.cycles['cycle'][-1])}")
@@ -674,9 +675,9 @@ def _join(logs: list[Log]) -> Log:
     rep.cycles = len(cycles)
     events = [e for log in logs for e in log.events]
     rep.events = len(events)
-    if rep.cycles and "t" in cycles.dtype.names:
+    if rep.cycles and "t" in names:
         rep.t_first, rep.t_last = _t_span(cycles["t"])
-    if rep.cycles > 1 and "cycle" in cycles.dtype.names:
+    if rep.cycles > 1 and "cycle" in names:
         step = np.diff(cycles["cycle"].astype(np.int64))
         bad = step != 1
         rep.cycle_gaps = int(np.count_nonzero(bad))

@@ -332,7 +332,8 @@ def summarize(log: Log) -> LogSummary:
         first_cycle=int(cycle[0]) if n else None, last_cycle=int(cycle[-1]) if n else None,
         gaps=int(np.count_nonzero(bad)), missing_cycles=int(np.sum(step[bad & (step > 1)] - 1)),
         t_first=t_first, t_last=t_last,
-        duration_s=n * period if period is not None else (t_last - t_first if t_first is not None else None),
+        duration_s=n * period if period is not None else (t_last - t_first if t_first is not None
+                                                          and t_last is not None else None),
         phases={p.name.lower(): int(np.count_nonzero(phase == int(p))) for p in Phase},
         overruns_late_wake=bit(Flag.OVERRUN_LATE_WAKE), overruns_slow_cycle=bit(Flag.OVERRUN_SLOW_CYCLE),
         late_by_a_period=late, tpdo_missing=(bit(Flag.TPDO_MISSING_2), bit(Flag.TPDO_MISSING_5)),
@@ -425,6 +426,12 @@ class RunConfig:
     path_config: PathConfig   # of the tracked path
     approach_speed_mps: float | None = None   # daemon: the move to the path's start
     fuzzy: FuzzySystem | None = None   # from the attachment's `fuzzy`; None: config/fuzzy.yaml of this checkout
+
+    def approach_speed(self) -> float:
+        """A daemon run's approach speed (m/s); LogError for a config without one (a simulated run's)."""
+        if self.approach_speed_mps is None:
+            raise LogError(f"a {self.kind} run's config has no trajectory.approach_speed_mps: no approach to re-derive")
+        return self.approach_speed_mps
 
 
 def run_config(log: Log) -> RunConfig:
@@ -572,13 +579,14 @@ def rerun(log: Log, config: RunConfig, controller: str | None = None, overrides:
         # The daemon plans the approach from the angles of the last enable cycle (logs written before
         # the enable phase was logged start at the approach: its own angles, checked below).
         before = start - 1 if start else 0
-        approach = approach_path(robot, path, config.approach_speed_mps, th2[before], th5[before])
+        speed = config.approach_speed()
+        approach = approach_path(robot, path, speed, th2[before], th5[before])
         logged_start = (float(log["x_ref"][start]), float(log["y_ref"][start]))
         stored = log["x_ref"].dtype.type   # format 2 stores references as float32: compare at that precision
         if tuple(float(stored(v)) for v in approach.config.start_m) != logged_start \
                 and all(map(math.isfinite, logged_start)):
             # the first approach reference is exactly the start point the daemon planned from
-            approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
+            approach = point_to_point(logged_start, path.sample(0.0)[:2], speed)
             notes.append(f"approach start taken from the logged reference of cycle {int(cycle[start])} (the "
                          "motors moved between the enable cycle the daemon planned from and the approach)")
         seq.begin_approach(start, approach.duration_s)
@@ -793,10 +801,11 @@ def closed_loop(log: Log, config: RunConfig, plant_config, controller: str | Non
     switch = 0
     if config.kind == "daemon":
         logged_start = (float(log["x_ref"][0]), float(log["y_ref"][0]))
+        speed = config.approach_speed()
         if all(map(math.isfinite, logged_start)):
-            approach = point_to_point(logged_start, path.sample(0.0)[:2], config.approach_speed_mps)
+            approach = point_to_point(logged_start, path.sample(0.0)[:2], speed)
         else:
-            approach = approach_path(model, path, config.approach_speed_mps, th2_0, th5_0)
+            approach = approach_path(model, path, speed, th2_0, th5_0)
         switch = math.ceil(approach.duration_s / period)
         step.reset(JointTrajectory(model, approach))
     rows = []

@@ -168,14 +168,23 @@ class Path:
         return x0 + dx * shape, y0 + dy * shape, dx * dshape, dy * dshape, dx * ddshape, dy * ddshape
 
 
-def point_to_point(start, end, speed_mps: float) -> Path:
+class Move(Path):
+    """A point-to-point path: it ends, so its duration is a number."""
+
+    @property
+    def duration_s(self) -> float:
+        c = self.config
+        return c.period_s / c.speed
+
+
+def point_to_point(start, end, speed_mps: float) -> Move:
     """Minimum-jerk move whose mean speed is `speed_mps` (peak is 1.875× that)."""
     distance = math.hypot(end[0] - start[0], end[1] - start[1])
-    return Path(PathConfig(kind="point-to-point", start_m=tuple(start), end_m=tuple(end),
+    return Move(PathConfig(kind="point-to-point", start_m=tuple(start), end_m=tuple(end),
                            period_s=max(distance / speed_mps, 0.05)))
 
 
-def approach_path(robot: FiveBar, path: Path, speed_mps: float, th2: float, th5: float) -> Path:
+def approach_path(robot: FiveBar, path: Path, speed_mps: float, th2: float, th5: float) -> Move:
     """The minimum-jerk move from where the motors are to the path's start (the daemon's approach; replay re-derives it)."""
     x, y, _, _ = robot.forward_kinematics(th2, th5)
     return point_to_point((x, y), path.sample(0.0)[:2], speed_mps)

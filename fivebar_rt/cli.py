@@ -137,39 +137,41 @@ def cmd_replay(args) -> int:
     if args.model or args.plant:
         raise UserError("--model and --plant go with --closed-loop")
     config = run_config(log) if (args.rerun or names or sets) else None
-    if sets and not names:
-        names = [config.controller]         # --set alone: the logged controller with other gains
-    for target, key, _ in sets:
-        if target is not None and target not in names:
-            raise UserError(f"--set {target}.{key}: {target} is not a what-if controller here "
-                            f"(--controller given: {', '.join(args.controller or ()) or 'none'}; "
-                            f"logged: {config.controller})")
     plans = []
-    if names:
-        from .control.build import with_overrides
-        for name in names:
-            overrides = {key: value for target, key, value in sets if target in (None, name)}
-            with_overrides(config.controllers, name, overrides)   # an unknown key or bad value: exit 2 now
-            plans.append((name, overrides))
+    if config is not None:
+        if sets and not names:
+            names = [config.controller]         # --set alone: the logged controller with other gains
+        for target, key, _ in sets:
+            if target is not None and target not in names:
+                raise UserError(f"--set {target}.{key}: {target} is not a what-if controller here "
+                                f"(--controller given: {', '.join(args.controller or ()) or 'none'}; "
+                                f"logged: {config.controller})")
+        if names:
+            from .control.build import with_overrides
+            for name in names:
+                overrides = {key: value for target, key, value in sets if target in (None, name)}
+                with_overrides(config.controllers, name, overrides)   # an unknown key or bad value: exit 2 now
+                plans.append((name, overrides))
     print(log.salvage)
     print(summary_text(summarize(log), args.events))
     code = 0
     results = []
-    if args.rerun:
-        result = rerun(log, config, progress=_progress(f"re-run {config.controller}"))
-        result.label = f"{config.controller} (re-run)"
-        print(rerun_text(log, result, config))
-        code = 0 if result.first_difference(log) is None else EXIT_FAILED
-        results.append(result)
-    if plans:
-        for name, overrides in plans:
-            label = name + "".join(f" {k}={v}" for k, v in overrides.items())
-            results.append(rerun(log, config, name, overrides, progress=_progress(f"what-if {label}")))
-        columns, window = what_if_columns(log, results)
-        print(f"what-if, OPEN LOOP: the logged measurements (th2, th5) through each controller; its torques "
-              f"never acted on the robot, so this compares control effort on the same inputs, not closed-loop "
-              f"tracking ({window}):")
-        print(what_if_table(columns))
+    if config is not None:      # --rerun, --controller or --set
+        if args.rerun:
+            result = rerun(log, config, progress=_progress(f"re-run {config.controller}"))
+            result.label = f"{config.controller} (re-run)"
+            print(rerun_text(log, result, config))
+            code = 0 if result.first_difference(log) is None else EXIT_FAILED
+            results.append(result)
+        if plans:
+            for name, overrides in plans:
+                label = name + "".join(f" {k}={v}" for k, v in overrides.items())
+                results.append(rerun(log, config, name, overrides, progress=_progress(f"what-if {label}")))
+            columns, window = what_if_columns(log, results)
+            print(f"what-if, OPEN LOOP: the logged measurements (th2, th5) through each controller; its torques "
+                  f"never acted on the robot, so this compares control effort on the same inputs, not closed-loop "
+                  f"tracking ({window}):")
+            print(what_if_table(columns))
     if args.plot:
         mask = tracking_mask(log)
         if mask.sum() < 2:

@@ -337,6 +337,8 @@ def identify_logs(paths: Sequence, prior: RobotConfig | None = None, baseline: R
         rate = log.rate_hz or 1000.0
         seconds += len(s) / rate
         samples.append(s)
+    if first_prior is None:   # no paths and no prior
+        raise IdentificationError("no log to identify from")
     robot = FiveBar(first_prior.robot)
     result = fit(samples, robot)
     result.seconds = seconds

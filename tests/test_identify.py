@@ -179,6 +179,14 @@ def test_identify_writes_a_robot_the_tools_accept(tmp_path, capsys):
     assert reg.base_parameters(config.robot) == pytest.approx(result.base, rel=1e-9)
 
 
+def test_no_log_is_refused_by_name_with_or_without_a_prior():
+    # without a prior, the robot came from the first log's attachment: none was an AttributeError on None
+    with pytest.raises(ident.IdentificationError, match="no log to identify from"):
+        ident.identify_logs([])
+    with pytest.raises(ident.IdentificationError, match="no samples"):
+        ident.identify_logs([], prior=ROBOT_CONFIG)
+
+
 @pytest.mark.parametrize("scenario, seconds, why", [("fig4-circle", 8.0, "condition number"),
                                                    ("fig4-line", 8.0, "condition number"),
                                                    ("fig4-lemniscate", 2.0, "barely moves")])

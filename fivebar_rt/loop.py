@@ -150,7 +150,7 @@ class Daemon:
                     notify.watchdog()                  # only from a loop whose cycles are on time
                     self.watchdog_due = self.cycle + self.watchdog_every
                 if self.log is not None and self.cycle >= self.log_check_due:
-                    self._check_log()
+                    self._check_log(self.log)
                 if seq.phase == Phase.NONE:
                     if self.hardware.power() == Power.ENABLED:
                         self._begin_approach()
@@ -216,15 +216,18 @@ class Daemon:
         # over a window) mean the loop cannot keep its deadline. Late wakes and host pauses are counted
         # but not faulted: the drives' heartbeat and our TPDO checks catch a loop that stalls.
         self.slow_streak = self.own_slowness.update(overrun == "slow_cycle", time.thread_time_ns() - woke_cpu_ns)
-        if self.log is not None:                                   # one record to the logger, from the first SYNC
+        log = self.log
+        if log is not None:                                        # one record to the logger, from the first SYNC
             handoff_ns = time.monotonic_ns()
             flags |= (0 if axis2.fresh else _MISS2) | (0 if axis5.fresh else _MISS5)
             if overrun is not None:
                 flags |= _LATE if overrun == "late_wake" else _SLOW
             if self.fault is not None:
                 flags |= _FAULT
-            self.log.write_cycle(self._record(th2, th5, tau2, tau5, axis2, axis5, wake_late_ns,
-                                              read_ns - woke_ns, computed_ns - read_ns, flags))
+            if log.dropped:                                        # records lost before this one
+                flags |= _OVERFLOW
+            log.write_cycle(self._record(th2, th5, tau2, tau5, axis2, axis5, wake_late_ns,
+                                         read_ns - woke_ns, computed_ns - read_ns, flags))
             self.stats.record_log(time.monotonic_ns() - handoff_ns)
         self.cycle += 1
 
@@ -276,11 +279,11 @@ class Daemon:
             return True
         return False
 
-    def _check_log(self) -> None:
+    def _check_log(self, log: LogWriter) -> None:
         """A logger that died or cannot write: a safe stop (LOG_FAILED), or with log.on_failure: continue
         an event and tracking on; from then on each record counts as lost (and carries LOG_OVERFLOW)."""
         self.log_check_due = self.cycle + self.log_check_every
-        problem = self.log.check()
+        problem = log.check()
         if problem is None:
             return
         if self.config.log.on_failure == "stop":
@@ -330,8 +333,7 @@ class Daemon:
                 th2, th5, step.state.w2, step.state.w5, ref.th2, ref.th5, ref.w2, ref.w5, ref.a2, ref.a5,
                 x, y, x_ref, y_ref, tau2, tau5, axis2.torque_actual_nm, axis5.torque_actual_nm,
                 out.s2, out.s5, out.sdot2, out.sdot5, axis2.statusword, axis5.statusword,
-                wake_late_us, wait_ns / 1e3, compute_ns / 1e3, self.period_s * 1e6 + wake_late_us,
-                flags | (_OVERFLOW if self.log.dropped else 0))
+                wake_late_us, wait_ns / 1e3, compute_ns / 1e3, self.period_s * 1e6 + wake_late_us, flags)
 
     def _emcy_events(self) -> None:
         for code, text in self.hardware.drain_events():
@@ -366,11 +368,12 @@ class Daemon:
         if self.stop_unconfirmed:
             self._event("fault", f"drives did not confirm the stop within {self.config.safety.stop_timeout_cycles} "
                                  f"cycles (states: {self._states()})")
+        reason = self.stop_request or "stopped"   # a fault and a refusal always set stop_request
         if self.fault is not None:
-            return Outcome(int(self.fault.fault_class), self.stop_request, self.fault, self.fault_detail)
+            return Outcome(int(self.fault.fault_class), reason, self.fault, self.fault_detail)
         if self.refused is not None:
-            return Outcome(int(self.refused), self.stop_request)
-        return Outcome(0, self.stop_request or "stopped")
+            return Outcome(int(self.refused), reason)
+        return Outcome(0, reason)
 
 
 def log_metadata(config: DaemonConfig, sim: bool) -> dict[str, str]:
@@ -469,7 +472,7 @@ def run(config: DaemonConfig, *, sim: bool = False, plant=None, duration_s: floa
         say(f"fivebar-rt: zero offsets: {calibration_note}")
         daemon = Daemon(config, master, duration_s=duration_s, log=log, out=say, server=server,
                         calibration_note=calibration_note, bus_text="simulated drives" if sim else None)
-        if sim:
+        if drives is not None:     # --sim
             daemon.own_slowness.elsewhere_ns = lambda: drives.poll_ns   # the drives' work is not the loop's
         try:
             outcome = daemon.run()

@@ -455,8 +455,7 @@ def test_the_summary_says_how_the_run_ended(tmp_path, events, end, expected):
     for kind, text, code in events:
         w.event(9, 9e-3, kind, text, code)
     if end is None:          # never finalised: the chunk is flushed, the summary never written
-        w._sink._flush_chunk()
-        w._sink._file.flush()
+        w._sink.maybe_flush(math.inf)
     else:
         w._sink.close(end, 0)
     log = load_log([path])

@@ -221,3 +221,43 @@ def test_replay_rerun_of_a_run_through_the_fake_switches_to_the_path_where_the_d
     assert result.first_difference(logged) is None and result.max_difference(logged) <= 1e-12
     assert int(result.compare.sum()) == int(((phase == int(Phase.APPROACH)) | (phase == int(Phase.TRACK))).sum())
     assert not any("different approach" in note for note in result.notes)
+
+
+def test_records_after_the_ring_overflowed_carry_log_overflow(tmp_path):
+    """The daemon sets LOG_OVERFLOW on every record once the log dropped one: the logger is stopped
+    (SIGSTOP) from the start until tracking begins, so its 16-slot ring overflows during the approach."""
+    import os
+    import signal
+
+    import numpy as np
+
+    from fivebar_rt.log import Flag, LogWriter
+    from fivebar_rt.loop import log_metadata
+    from fivebar_rt.replay import load_log
+
+    daemon, fake, messages = make(duration_s=0.2)
+    path = tmp_path / "overflow.mcap"
+    with LogWriter(path, daemon.config, log_metadata(daemon.config, sim=True), daemon.config.loop.rate_hz,
+                   scene_hz=0.0, capacity=16) as log:
+        os.kill(log.logger_pid, signal.SIGSTOP)
+        resumed = []
+
+        def out(text):
+            messages.append(text)
+            if "tracking " in text and not resumed:     # the logger runs again from here on
+                os.kill(log.logger_pid, signal.SIGCONT)
+                resumed.append(daemon.cycle)
+
+        daemon.out, daemon.log = out, log
+        try:
+            assert daemon.run().exit_code == 0
+        finally:
+            os.kill(log.logger_pid, signal.SIGCONT)
+        dropped = log.dropped
+    logged = load_log([path])
+    cycles = logged["cycle"].astype(np.int64)
+    flagged = (logged["flags"] & int(Flag.LOG_OVERFLOW)) != 0
+    first_gap = int(np.argmax(np.diff(cycles) > 1)) + 1     # the first record after records were dropped
+    assert resumed and dropped > 100 and np.diff(cycles).max() > 100
+    assert not flagged[:first_gap].any() and flagged[first_gap:].all()
+    assert int(cycles[-1]) == daemon.cycle - 1 and int(cycles[first_gap]) >= resumed[0]   # none while stopped

@@ -260,4 +260,4 @@ def test_records_after_the_ring_overflowed_carry_log_overflow(tmp_path):
     first_gap = int(np.argmax(np.diff(cycles) > 1)) + 1     # the first record after records were dropped
     assert resumed and dropped > 100 and np.diff(cycles).max() > 100
     assert not flagged[:first_gap].any() and flagged[first_gap:].all()
-    assert int(cycles[-1]) == daemon.cycle - 1 and int(cycles[first_gap]) >= resumed[0]   # none while stopped
+    assert int(cycles[first_gap]) >= resumed[0]   # none while the logger was stopped

@@ -39,6 +39,7 @@ _CUTOFF0 = Range(0.0, 1000.0, "Hz")
 _ADAPT = Range(0.0, 1e4)
 _PAYLOAD = Range(0.0, 10.0, "kg", low_open=True)
 _APPROACH = Range(0.0, 20.0, "rad/s")
+_NORM = Range(0.0, 100.0, "N·m/kg")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,6 +50,9 @@ class SlidingGains:
     disturbance_observer_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
     payload_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     payload_max_kg: float = checked(2.0, _PAYLOAD, "a positive bound on the payload estimate")
+    # Y₀ of the normalised payload gradient γ·sᵀY/(1 + |Y|²/Y₀²) (0 = the plain gradient γ·sᵀY)
+    payload_norm_nm_per_kg: float = checked(0.0, _NORM, "a regressor scale (0 = off)")
+    payload_on_path: bool = False     # true: the payload learns only on the path, as the friction estimate
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
@@ -67,6 +71,8 @@ class FSMCGains(SlidingGains):
     s_range_radps: float = required(Range(0.0, 100.0, "rad/s", low_open=True), "a positive normalisation range of s")
     sdot_range_radps2: float = required(Range(0.0, 1e6, "rad/s²", low_open=True),
                                         "a positive normalisation range of ṡ")
+    # > 0: Ṡ per axis and pose = this × k_f/M_ii(q), the rate the full fuzzy output gives s (0: Ṡ fixed)
+    sdot_rate_scale: float = checked(0.0, Range(0.0, 100.0), "a scale of the reaching rate k_f/M (0 = off)")
 
 
 class _SlidingBase:
@@ -83,6 +89,9 @@ class _SlidingBase:
         self.gamma, self.payload_max = gains.payload_adaptation, gains.payload_max_kg
         self.gamma_f = gains.friction_adaptation
         self.payload_step, self.friction_step = self.gamma * dt, self.gamma_f * dt
+        norm = gains.payload_norm_nm_per_kg
+        self.payload_inv_norm2 = 1.0 / (norm * norm) if norm else 0.0
+        self.payload_on_path = gains.payload_on_path
         self.adaptive = bool(self.gamma or self.gamma_f)
         self.predict = gains.delay_compensation
         self.error_band = self.speed / self.lam if self.speed else math.inf
@@ -99,6 +108,7 @@ class _SlidingBase:
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
+        self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
@@ -156,8 +166,16 @@ class _SlidingBase:
                 # with it); the estimate m takes one Slotine–Li gradient step.
                 y2, y5 = ref.payload2, ref.payload5
                 m = self.payload
-                if adapt:
-                    m -= self.payload_step * (s2 * y2 + s5 * y5)
+                if adapt and self.payload_on_path:
+                    eb = self.error_band
+                    learn = -eb < e2 < eb and -eb < e5 < eb
+                else:
+                    learn = adapt
+                if learn:
+                    step = self.payload_step
+                    if self.payload_inv_norm2:   # normalised: the same learning time on slow paths as on fast
+                        step /= 1.0 + (y2 * y2 + y5 * y5) * self.payload_inv_norm2
+                    m -= step * (s2 * y2 + s5 * y5)
                     m = 0.0 if m < 0.0 else (self.payload_max if m > self.payload_max else m)
                     self.payload = m
                 p2, p5 = m * y2, m * y5
@@ -193,6 +211,7 @@ class _SlidingBase:
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5
+        self.m11, self.m22 = m11, m22
 
 
 class SlidingMode(_SlidingBase):
@@ -221,13 +240,20 @@ class FuzzySlidingMode(_SlidingBase):
         self.band = gains.s_range_radps
         self.kf, self.s_range, self.sdot_range = gains.kf_nm, gains.s_range_radps, gains.sdot_range_radps2
         self.fuzzy = (fuzzy or paper_fuzzy()).surface()
+        # ṡ/Ṡ with Ṡ = c·k_f/M_ii: ṡ·M_ii/(c·k_f)
+        self.sdot_per_inertia = 1.0 / (gains.sdot_rate_scale * gains.kf_nm) if gains.sdot_rate_scale else 0.0
         self._fuzzy = self.fuzzy.infer   # a bound method: calling the instance goes through its __call__ slot, slower
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
-        out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
-        out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        per = self.sdot_per_inertia
+        if per:
+            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
+            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
+        else:
+            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
+            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out

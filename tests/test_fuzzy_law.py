@@ -1,0 +1,180 @@
+"""Issue 12 §2 and §3: the normalised ṡ input of the fuzzy law and the payload estimate up to 2 kg.
+
+Each new option at 0/off gives the laws of before bit for bit (the torques of main before them,
+run from `git archive`); on, each does what docs/fuzzy.md and docs/model.md say, checked against
+the model's M and the regressor computed here independently.
+"""
+import dataclasses
+import hashlib
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fivebar_rt.config import CONFIG_DIR, ConfigError
+from fivebar_rt.control.base import ControlOutput, JointReference, JointState
+from fivebar_rt.control.build import build_controller, load_controllers, with_overrides
+from fivebar_rt.control.fuzzy import paper_fuzzy
+from fivebar_rt.model import FiveBar, load_robot_config
+from fivebar_rt.replay import tracking_metrics
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+
+REPO = CONFIG_DIR.parent
+BEFORE = "742556e"   # main before the options of this file
+ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
+ROBOT = FiveBar(ROBOT_CONFIG.robot)
+SHIPPED = load_controllers(CONFIG_DIR / "controllers.yaml")
+NEW_OFF = {"sdot_rate_scale": 0.0, "payload_norm_nm_per_kg": 0.0, "payload_on_path": False}
+
+# Both trees run the gains of the old tree (the new options absent there, set off here): one sha256 per
+# run of both torque columns.
+DIGEST = """
+import dataclasses, hashlib, sys
+import numpy as np
+from fivebar_rt.control.build import load_controllers
+from fivebar_rt.model import load_robot_config
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+base = load_controllers(sys.argv[1] + "/controllers.yaml")
+robot = load_robot_config(sys.argv[1] + "/robot.yaml")
+for name, law, extra in CASES:
+    gains = getattr(base, law)
+    extra = {k: v for k, v in {**NEW_OFF, **extra}.items() if hasattr(gains, k)}
+    c = dataclasses.replace(base, **{law: dataclasses.replace(gains, **extra)})
+    run = simulate(robot, c, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
+    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
+    print(hashlib.sha256(tau.tobytes()).hexdigest())
+"""
+CASES = [("fig5-circle-payload", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
+         ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {"delay_compensation": True}),
+         ("fig5-line-mismatch-payload", "smc", {}),
+         ("fig4-circle-2x-payload", "fsmc", {"payload_adaptation": 0.0, "friction_adaptation": 0.0,
+                                              "approach_speed_radps": 0.0})]   # the paper's FSMC
+
+
+def digests(source: Path, config: Path, cwd: Path) -> list[str]:
+    code = f"CASES = {CASES!r}\nNEW_OFF = {NEW_OFF!r}\n" + DIGEST
+    out = subprocess.run([sys.executable, "-c", code, str(config)], cwd=cwd,
+                         env={"PYTHONPATH": str(source), "PATH": "/usr/bin:/bin"},
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
+def test_every_new_option_off_gives_the_torques_of_before_bit_for_bit(tmp_path):
+    git = shutil.which("git")
+    if git is None or subprocess.run([git, "-C", str(REPO), "cat-file", "-e", f"{BEFORE}^{{commit}}"],
+                                     capture_output=True).returncode != 0:
+        pytest.skip(f"commit {BEFORE} (the code before these options) is not in this checkout")
+    before = tmp_path / "before"
+    before.mkdir()
+    archive = subprocess.run([git, "-C", str(REPO), "archive", BEFORE, "fivebar_rt", "config"],
+                             capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(before)], input=archive.stdout, check=True)
+    old, new = digests(before, before / "config", tmp_path), digests(REPO, before / "config", tmp_path)
+    assert len(old) == len(CASES) and old == new
+    # ... and each option, on, changes them: the comparison can fail
+    base = load_controllers(before / "config" / "controllers.yaml")
+    for change in ({"sdot_rate_scale": 3.0}, {"payload_norm_nm_per_kg": 0.3}, {"payload_on_path": True}):
+        c = dataclasses.replace(base, fsmc=dataclasses.replace(base.fsmc, **{**NEW_OFF, **change}))
+        run = simulate(ROBOT_CONFIG, c, with_changes(named_scenario(CASES[0][0]), duration_s=1.5), "fsmc",
+                       compiled=False)
+        tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
+        assert hashlib.sha256(tau.tobytes()).hexdigest() != new[0], change
+
+
+def _state_and_ref():
+    th2, th5 = ROBOT.inverse_kinematics(0.16, 0.37)
+    state = JointState(th2 + 0.004, th5 - 0.003, 0.3, -0.1)
+    state.links = ROBOT.link_state(state.th2, state.th5)
+    return state, JointReference(th2, th5, 0.2, 0.1, 1.0, -2.0, payload2=-0.4, payload5=0.7)
+
+
+def _law(name="fsmc", **gains):
+    return build_controller(name, ROBOT, with_overrides(SHIPPED, name, {k: str(v) for k, v in gains.items()}), 0.001)
+
+
+def test_normalised_sdot_is_divided_by_the_reaching_rate_of_each_axis():
+    """ṡ/Ṡᵢ with Ṡᵢ = c·k_f/Mᵢᵢ(q): M from the model's own mass matrix at the measured pose, T_f from
+    the exact Mamdani inference, independent of the law's fast path."""
+    c = 2.0
+    law = _law(sdot_rate_scale=c, payload_adaptation=0, friction_adaptation=0)
+    g = law.gains
+    state, ref = _state_and_ref()
+    out = ControlOutput()
+    law.update(state, ref, out)
+    state.w2, state.w5 = state.w2 + 0.4, state.w5 - 0.6    # s moves: ṡ (filtered) is now far from 0
+    law.update(state, ref, out)
+    m11, _, m22, _, _ = ROBOT.mass_and_bias(state.th2, state.th5, state.w2, state.w5)
+    fuzzy = paper_fuzzy()
+    for sw, s, sdot, m in ((out.switch2, out.s2, out.sdot2, m11), (out.switch5, out.s5, out.sdot5, m22)):
+        x = sdot / (c * g.kf_nm / m)
+        assert 0.05 < abs(x) < 1.0                      # the input is in range and not negligible
+        assert sw == pytest.approx(g.kf_nm * fuzzy.infer(s / g.s_range_radps, x), abs=2e-3 * g.kf_nm)
+    # and the fixed Ṡ would have given another torque (the comparison can fail)
+    fixed = g.kf_nm * fuzzy.infer(out.s2 / g.s_range_radps, out.sdot2 / g.sdot_range_radps2)
+    assert abs(fixed - out.switch2) > 0.05
+
+
+def _one_payload_step(**gains):
+    law = _law(**gains)
+    state, ref = _state_and_ref()
+    out = law.update(state, ref, ControlOutput())
+    return law.payload, out, ref
+
+
+def test_normalised_payload_step_is_the_gradient_over_one_plus_the_regressor_energy():
+    plain, out, ref = _one_payload_step(payload_norm_nm_per_kg=0)
+    norm = 0.3
+    scaled, _, _ = _one_payload_step(payload_norm_nm_per_kg=norm)
+    g = SHIPPED.fsmc
+    grad = -(out.s2 * ref.payload2 + out.s5 * ref.payload5)
+    assert grad > 0                                   # this state raises the estimate (not clipped at 0)
+    assert plain == pytest.approx(g.payload_adaptation * 0.001 * grad, rel=1e-12)
+    energy = ref.payload2 ** 2 + ref.payload5 ** 2
+    assert scaled == pytest.approx(plain / (1 + energy / norm ** 2), rel=1e-12)
+
+
+def test_payload_on_path_freezes_the_estimate_off_the_path_only():
+    state, ref = _state_and_ref()
+    v = SHIPPED.fsmc.approach_speed_radps / SHIPPED.fsmc.lambda_per_s   # the error band |e| < v/λ
+    for offset, learns in ((0.5 * v, True), (2.0 * v, False)):
+        law = _law(payload_on_path=True)
+        state.th2 = ref.th2 + offset
+        speed = SHIPPED.fsmc.approach_speed_radps   # s = ė + v·tanh(λe/v): keep it inside the boundary layer
+        state.w2 = ref.w2 - 0.99 * speed * math.tanh(SHIPPED.fsmc.lambda_per_s * offset / speed)
+        state.links = ROBOT.link_state(state.th2, state.th5)
+        s2 = ControlOutput()
+        _law(payload_adaptation=0).update(state, ref, s2)
+        ref.payload2, ref.payload5 = (-1.0 if s2.s2 > 0 else 1.0), 0.0   # a regressor that raises the estimate
+        out = law.update(state, ref, ControlOutput())
+        assert abs(out.s2) < SHIPPED.fsmc.s_range_radps and out.s2 == s2.s2
+        assert (law.payload > 0.0) == learns, offset
+
+
+def test_shipped_payload_bound_covers_a_2kg_tool_and_is_configurable(tmp_path):
+    for name in ("smc", "fsmc"):
+        assert getattr(SHIPPED, name).payload_max_kg >= 2.0
+    with pytest.raises(ConfigError, match=r"fsmc.payload_norm_nm_per_kg.*\[0, 100\] N·m/kg"):
+        with_overrides(SHIPPED, "fsmc", {"payload_norm_nm_per_kg": "-1"})
+    with pytest.raises(ConfigError, match=r"fsmc.sdot_rate_scale.*\[0, 100\]"):
+        with_overrides(SHIPPED, "fsmc", {"sdot_rate_scale": "1e3"})
+
+
+def test_a_2kg_tool_is_learned_and_tracked_at_base_speed():
+    """The 2 kg tool the model does not know, on the base-speed circle from rest 13 cm off (the issue's
+    ranges: the reference torque on the true plant stays under 80 % of the limit)."""
+    estimates = []
+    scenario = with_changes(named_scenario("fig5-circle-payload"),
+                            plant=dataclasses.replace(named_scenario("fig5-circle-payload").plant, payload_kg=2.0))
+    run = simulate(ROBOT_CONFIG, SHIPPED, scenario, "fsmc",
+                   on_cycle=lambda k, step: estimates.append(step.controller.payload))
+    m = tracking_metrics(run.data)
+    assert m.converged_rms_mm < 0.5 and m.time_to_1mm_s <= 1.0
+    assert np.mean(estimates[-1000:]) == pytest.approx(2.0, rel=0.15)
+    assert max(estimates) < SHIPPED.fsmc.payload_max_kg        # never held at the bound

@@ -19,8 +19,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   # Beyond the paper (docs/model.md); each 0 gives eq. 5–6 exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
   payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
-  payload_max_kg: 1.0            # heaviest tool assumed (2× the scenarios' 0.5 kg): bounds the estimate's
-                                 # overshoot at the end of an approach
+  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.0      # far from the path, approach at this joint speed
   delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
@@ -30,14 +29,16 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   lambda_per_s: 30.0
   kf_nm: 3.8             # full-scale fuzzy output (the torque limit: fastest reaching)
   s_range_radps: 3.0     # S: slope 1.5·k_f/S = 1.9 N·m per rad/s at s = 0 (SMC's k/Φ: 2.0)
-  sdot_range_radps2: 3000.0  # Ṡ: smaller values amplify the noise of ṡ into torque (≤ 200 limit-cycles at 5 ms)
-  sdot_filter_hz: 3.0    # low-pass on the difference of s
+  sdot_range_radps2: 3000.0  # Ṡ fixed (the paper's normalisation): unused while sdot_rate_scale > 0
+  sdot_rate_scale: 2.0   # Ṡ per axis = 2·k_f/M_ii(q), the rate the full output gives s (docs/fuzzy.md); 0: Ṡ above
+  sdot_filter_hz: 3.0    # low-pass on the difference of s (10–25 Hz limit-cycles at 10 ms)
   # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of docs/model.md exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
-  payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
-  payload_max_kg: 1.0            # heaviest tool assumed (2× the scenarios' 0.5 kg): bounds the estimate's
-                                 # overshoot at the end of an approach
+  payload_adaptation: 300.0      # adaptive tool-payload mass (Slotine–Li), normalised gradient:
+  payload_norm_nm_per_kg: 0.2    # step γ·dt·sᵀY/(1 + |Y|²/Y₀²): 2 kg learned at base speed too (docs/model.md)
+  payload_on_path: true          # learns only on the path: the approach's residuals are not the payload
+  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
   delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
-  stable_rate_hz: [150.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  stable_rate_hz: [200.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

@@ -34,8 +34,8 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   sdot_filter_hz: 3.0    # low-pass on the difference of s (10–25 Hz limit-cycles at 10 ms)
   # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of docs/model.md exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
-  payload_adaptation: 300.0      # adaptive tool-payload mass (Slotine–Li), normalised gradient:
-  payload_norm_nm_per_kg: 0.2    # step γ·dt·sᵀY/(1 + |Y|²/Y₀²): 2 kg learned at base speed too (docs/model.md)
+  payload_adaptation: 150.0      # adaptive tool-payload mass (Slotine–Li), normalised gradient:
+  payload_norm_nm_per_kg: 1.0    # step γ·dt·sᵀY/(1 + |Y|²/Y₀²): 2 kg learned at base speed too (docs/model.md)
   payload_on_path: true          # learns only on the path: the approach's residuals are not the payload
   payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor

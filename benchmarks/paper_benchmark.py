@@ -232,10 +232,15 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "to come within 1 mm. The gain set above (5cd4f2e) meets both: S = 3.0 (slope 1.5·k_f/S = 1.9 N·m per rad/s, "
         "below SMC's 2.0), Ṡ = 3000 rad/s², a 3 Hz ṡ filter, the approach at 3 rad/s and the payload estimate "
         "bounded at 1 kg (it overshot at the end of an approach).",
-        "- Ṡ ≤ 200 rad/s² amplifies the noise of ṡ into torque (median TV ×1.8, and limit cycles at 5 ms), so Ṡ "
-        "stays large and the fuzzy term acts mostly through s: with the gains above |ṡ/Ṡ| stays under 1 % "
-        "of its range (≤ 0.009 on the approach, ≈ 1.5e-5 RMS once converged), so in effect the rule "
-        "table's ṡ = 0 row, a shaped function of s alone.",
+        "- Until issue 12, Ṡ ≤ 200 rad/s² amplified the noise of ṡ into torque (median TV ×1.8, and limit cycles at "
+        "5 ms), so Ṡ stayed at 3000 rad/s² and |ṡ/Ṡ| under 1 % of its range: in effect the rule table's ṡ = 0 "
+        "row. Since, `sdot_rate_scale` = 2 normalises ṡ per axis by the reaching rate 2·k_f/M_ii(q) "
+        "(55–85 rad/s² per unit, docs/fuzzy.md): with ṡ removed again the worst RMS here is 0.339 mm instead of "
+        "0.264, the worst approach 0.651 s instead of 0.560; the price is the torque variation (median 6.6 → 8.5 "
+        "N·m/s) and the lowest loop rate (200 Hz instead of 150, docs/control-rates.md).",
+        "- Payload up to 2 kg (issue 12 §3): the bound is 2.5 kg, and the payload estimate takes a normalised "
+        "gradient step γ·dt·sᵀY/(1 + |Y|²/Y₀²) (γ = 150, Y₀ = 1 N·m/kg: the plain γ = 50's rate on the 2× paths, "
+        "3× it on slow ones) and learns only on the path (docs/model.md).",
         "",
     ]
     for c in controllers:

@@ -202,9 +202,9 @@ def test_run_sim_at_a_low_rate_tracks_or_is_refused_at_start_up(tmp_path, rate):
 
 def test_the_predictor_lets_the_daemon_track_at_100_hz(tmp_path):
     """At 100 Hz the shipped watchdog count is too long and the paper's FSMC (predictor off, shipped) is
-    refused by its range; with the watchdog at 2 cycles and the predictor on (offline: RMS 0.17 mm at
-    100 Hz, range [125, 4000] Hz by its torque variation, docs/control-rates.md) the daemon tracks, where
-    the paper's law, let through, stops on FOLLOWING_ERROR (9.3 mm) as tracking begins."""
+    refused by its range; with the watchdog at 2 cycles and the predictor on (range measured
+    [100, 4000] Hz, docs/control-rates.md) the daemon tracks, where the paper's law, let through,
+    stops on FOLLOWING_ERROR (9.3 mm) as tracking begins."""
     fixes = (("overrun_streak: 5", "overrun_streak: 10000"), ("tpdo_missing_cycles: 3 ", "tpdo_missing_cycles: 2 "))
     cmd = [*CLI, "run", "--sim", "--rate", "100", "--duration", "3", "--socket", str(tmp_path / "s.sock"), "--config"]
     shipped = subprocess.run([*cmd, str(daemon_config_copy(tmp_path, *fixes))], capture_output=True, text=True,

@@ -95,20 +95,21 @@ def _state_and_ref():
     return state, JointReference(th2, th5, 0.2, 0.1, 1.0, -2.0, payload2=-0.4, payload5=0.7)
 
 
-def _law(name="fsmc", **gains):
-    return build_controller(name, ROBOT, with_overrides(SHIPPED, name, {k: str(v) for k, v in gains.items()}), 0.001)
+def _law(name="fsmc", dt=0.001, **gains):
+    return build_controller(name, ROBOT, with_overrides(SHIPPED, name, {k: str(v) for k, v in gains.items()}), dt)
 
 
-def test_normalised_sdot_is_divided_by_the_reaching_rate_of_each_axis():
-    """ṡ/Ṡᵢ with Ṡᵢ = c·k_f/Mᵢᵢ(q): M from the model's own mass matrix at the measured pose, T_f from
-    the exact Mamdani inference, independent of the law's fast path."""
-    c = 2.0
-    law = _law(sdot_rate_scale=c, payload_adaptation=0, friction_adaptation=0)
+@pytest.mark.parametrize("dt, knee", [(0.001, 1.0), (0.005, 1.0), (0.01, 4.0)])
+def test_normalised_sdot_is_divided_by_the_reaching_rate_of_each_axis(dt, knee):
+    """ṡ/Ṡᵢ with Ṡᵢ = c·k_f/Mᵢᵢ(q)·max(1, dt/5 ms)²: M from the model's own mass matrix at the measured
+    pose, T_f from the exact Mamdani inference, independent of the law's fast path."""
+    c = 2.0 * knee
+    law = _law(dt=dt, sdot_rate_scale=2.0, payload_adaptation=0, friction_adaptation=0)
     g = law.gains
     state, ref = _state_and_ref()
     out = ControlOutput()
     law.update(state, ref, out)
-    state.w2, state.w5 = state.w2 + 0.4, state.w5 - 0.6    # s moves: ṡ (filtered) is now far from 0
+    state.w2, state.w5 = state.w2 + 0.4 * knee, state.w5 - 0.6 * knee   # s moves: ṡ (filtered) far from 0
     law.update(state, ref, out)
     m11, _, m22, _, _ = ROBOT.mass_and_bias(state.th2, state.th5, state.w2, state.w5)
     fuzzy = paper_fuzzy()
@@ -116,9 +117,9 @@ def test_normalised_sdot_is_divided_by_the_reaching_rate_of_each_axis():
         x = sdot / (c * g.kf_nm / m)
         assert 0.05 < abs(x) < 1.0                      # the input is in range and not negligible
         assert sw == pytest.approx(g.kf_nm * fuzzy.infer(s / g.s_range_radps, x), abs=2e-3 * g.kf_nm)
-    # and the fixed Ṡ would have given another torque (the comparison can fail)
-    fixed = g.kf_nm * fuzzy.infer(out.s2 / g.s_range_radps, out.sdot2 / g.sdot_range_radps2)
-    assert abs(fixed - out.switch2) > 0.05
+    # and the fixed Ṡ (at 10 ms: Ṡ without the dt scaling) would have given another torque: the comparison can fail
+    other = out.sdot2 / g.sdot_range_radps2 if knee == 1.0 else out.sdot2 * m11 / (2.0 * g.kf_nm)
+    assert abs(g.kf_nm * fuzzy.infer(out.s2 / g.s_range_radps, other) - out.switch2) > 2 * 2e-3 * g.kf_nm
 
 
 def _one_payload_step(**gains):

@@ -26,6 +26,9 @@ from .fuzzy import paper_fuzzy
 from .predict import ahead
 
 FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this speed
+# Periods above this scale the normalised Ṡ by (dt/knee)²: with c = 2 the rate input limit-cycled at 10 ms
+# (torque variation 25× that of 1 ms), with c ≥ 8 there not (docs/fuzzy.md).
+SDOT_KNEE_S = 0.005
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
 
@@ -240,8 +243,9 @@ class FuzzySlidingMode(_SlidingBase):
         self.band = gains.s_range_radps
         self.kf, self.s_range, self.sdot_range = gains.kf_nm, gains.s_range_radps, gains.sdot_range_radps2
         self.fuzzy = (fuzzy or paper_fuzzy()).surface()
-        # ṡ/Ṡ with Ṡ = c·k_f/M_ii: ṡ·M_ii/(c·k_f)
-        self.sdot_per_inertia = 1.0 / (gains.sdot_rate_scale * gains.kf_nm) if gains.sdot_rate_scale else 0.0
+        # ṡ/Ṡ with Ṡ = c·k_f/M_ii: ṡ·M_ii/(c·k_f); above SDOT_KNEE_S, Ṡ grows with dt² (docs/fuzzy.md)
+        scale = gains.sdot_rate_scale * max(1.0, dt / SDOT_KNEE_S) ** 2
+        self.sdot_per_inertia = 1.0 / (scale * gains.kf_nm) if scale else 0.0
         self._fuzzy = self.fuzzy.infer   # a bound method: calling the instance goes through its __call__ slot, slower
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:

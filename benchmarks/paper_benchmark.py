@@ -160,6 +160,15 @@ def main(argv=None):
         write_doc(results, controllers, table, checks, speeds, wall, args.jobs, load)
 
 
+def _gain_text(value) -> str:
+    """A gain as the YAML has it: numbers short, booleans and ranges (stable_rate_hz) as written."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, tuple):
+        return "[" + ", ".join(f"{v:g}" for v in value) + "]"
+    return f"{value:g}"
+
+
 def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
     img = DOCS / "img"
     img.mkdir(parents=True, exist_ok=True)
@@ -197,7 +206,7 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "",
         "## The gain sets, and what the sweeps behind them showed",
         "",
-        *[f"- {name}: " + ", ".join(f"{k} = {v:g}" for k, v in dataclasses.asdict(getattr(gains, name)).items())
+        *[f"- {name}: " + ", ".join(f"{k} = {_gain_text(v)}" for k, v in dataclasses.asdict(getattr(gains, name)).items())
           for name in controllers],
         "",
         "Why the earlier gain set (λ = 40, disturbance observer at 4 Hz, no estimates) missed, from the "

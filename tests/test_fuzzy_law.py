@@ -179,3 +179,29 @@ def test_a_2kg_tool_is_learned_and_tracked_at_base_speed():
     assert m.converged_rms_mm < 0.5 and m.time_to_1mm_s <= 1.0
     assert np.mean(estimates[-1000:]) == pytest.approx(2.0, rel=0.15)
     assert max(estimates) < SHIPPED.fsmc.payload_max_kg        # never held at the bound
+
+
+@pytest.mark.parametrize("name", ["smc", "fsmc"])
+def test_the_shipped_sliding_laws_keep_nothing_per_cycle(name):
+    """The hot path with the new options on (ṡ normalised, normalised payload on the path): no object kept
+    per cycle and nothing for the garbage collector (the measure of tests/test_rt.py)."""
+    import gc
+
+    from fivebar_rt import rt
+    law = build_controller(name, ROBOT, SHIPPED, 0.001)
+    state, ref = _state_and_ref()
+    out = ControlOutput()
+
+    def cycles(n):
+        for i in range(n):
+            state.w2 = 0.3 + 1e-4 * (i % 13)          # s and ṡ move, the estimates learn
+            law.update(state, ref, out)
+            law.torque_applied(out.tau2, out.tau5)
+
+    with rt.gc_frozen():
+        cycles(100)
+        blocks, tracked = sys.getallocatedblocks(), gc.get_count()[0]
+        cycles(10_000)
+        assert sys.getallocatedblocks() - blocks < 20
+        assert gc.get_count()[0] - tracked < 5
+    assert law.payload > 0.0                           # the payload estimate did run

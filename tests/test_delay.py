@@ -209,7 +209,7 @@ def test_the_predictor_lets_the_daemon_track_at_100_hz(tmp_path):
     cmd = [*CLI, "run", "--sim", "--rate", "100", "--duration", "3", "--socket", str(tmp_path / "s.sock"), "--config"]
     shipped = subprocess.run([*cmd, str(daemon_config_copy(tmp_path, *fixes))], capture_output=True, text=True,
                              timeout=300)
-    assert shipped.returncode == 2 and "loop.rate_hz" in shipped.stderr and "150..4000 Hz" in shipped.stderr, shipped
+    assert shipped.returncode == 2 and "loop.rate_hz" in shipped.stderr and "200..4000 Hz" in shipped.stderr, shipped
     on = subprocess.run([*cmd, str(narrowed(tmp_path, "[100.0, 4000.0]", *fixes, predict=True))], capture_output=True,
                         text=True, timeout=300)
     assert on.returncode == 0, on

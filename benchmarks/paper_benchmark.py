@@ -2,8 +2,13 @@
 
     .venv/bin/python benchmarks/paper_benchmark.py            # all 216 scenarios × 3 controllers
     .venv/bin/python benchmarks/paper_benchmark.py --filter fig5 --controllers fsmc --set fsmc.kf_nm=3.5
+    .venv/bin/python benchmarks/paper_benchmark.py --matrix both         # + the extended matrix: issue 12's targets
+    .venv/bin/python benchmarks/paper_benchmark.py --case 'path=rectangle,dt=7ms,speed=2.3,payload=1.7kg'
+    .venv/bin/python benchmarks/paper_benchmark.py --matrix extended --scheduler tcp://127.0.0.1:8786
 
-Writes docs/paper-benchmark.md (and plots in docs/img/) unless --no-write.
+Cases run as independent tasks through fivebar_rt/sweep.py: local processes (--workers, default the CPU
+count) or a Dask cluster (--scheduler). Writes docs/paper-benchmark.md (--matrix paper) or
+docs/extended-benchmark.md (extended, both), with plots in docs/img/, unless --no-write, --filter or --case.
 """
 from __future__ import annotations
 
@@ -11,21 +16,23 @@ import argparse
 import dataclasses
 import datetime
 import math
-import multiprocessing
 import os
 import platform
 import sys
 import time
 from pathlib import Path
 
+import extended_doc
 import numpy as np
 
-from fivebar_rt.config import CONFIG_DIR
-from fivebar_rt.control.build import load_controllers, with_overrides
+from fivebar_rt import matrix, sweep
+from fivebar_rt.config import CONFIG_DIR, ConfigError
+from fivebar_rt.control.build import load_controllers
+from fivebar_rt.extended import load_cases
 from fivebar_rt.model import load_robot_config
-from fivebar_rt.replay import plot_run, tracking_metrics
-from fivebar_rt.scenario import named_scenario, scenario_names
-from fivebar_rt.simulate import SimulationDiverged, simulate
+from fivebar_rt.replay import plot_run
+from fivebar_rt.scenario import load_scenario, named_scenario, scenario_names
+from fivebar_rt.simulate import simulate
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 PLOTS = ("fig5-circle-mismatch", "fig6-lemniscate-2x-dt5-mismatch-payload", "fig4-line-2x-mismatch")
@@ -38,20 +45,6 @@ def _overrides(pairs):
         name, _, gain = key.partition(".")
         by_controller.setdefault(name, {})[gain] = value
     return by_controller
-
-
-def run_case(job):
-    scenario_name, controller, overrides = job
-    robot = load_robot_config(CONFIG_DIR / "robot.yaml")
-    controllers = load_controllers(CONFIG_DIR / "controllers.yaml")
-    for name, gains in overrides.items():
-        controllers = with_overrides(controllers, name, gains)
-    scenario = named_scenario(scenario_name)
-    try:
-        run = simulate(robot, controllers, scenario, controller)
-    except SimulationDiverged:
-        return scenario_name, controller, None, math.nan
-    return scenario_name, controller, tracking_metrics(run.data), run.realtime_factor
 
 
 def is_offset(name):
@@ -121,46 +114,85 @@ def shortfalls(results, controller):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default="paper",
+                        help="the paper's 216 scenarios, the extended matrix (fivebar_rt/extended.py), or both")
     parser.add_argument("--filter", default="", help="only scenarios whose name contains all these comma-separated parts")
+    parser.add_argument("--case", action="append", default=[], metavar="KEY=VALUE,...",
+                        help="run this extended case (any in the ranges, e.g. 'dt=7ms,speed=2.3,payload=1.7kg'); repeatable")
+    parser.add_argument("--cases", metavar="FILE.yaml", help="run the extended cases listed in this YAML file")
     parser.add_argument("--controllers", default="ctc,smc,fsmc")
     parser.add_argument("--set", action="append", default=[], metavar="CTL.KEY=VALUE", help="gain override")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    sweep.add_arguments(parser)
+    parser.add_argument("--jobs", type=int, help="the same as --workers (kept for old scripts)")
     parser.add_argument("--no-write", action="store_true", help="print only; don't write docs/")
     args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, sweep.SweepError) as exc:
+        print(f"paper_benchmark: error: {exc}", file=sys.stderr)
+        return 2
 
+
+def run(args) -> int:
     parts = [p for p in args.filter.split(",") if p]
-    names = [n for n in scenario_names() if all(p in n for p in parts)]
     controllers = args.controllers.split(",")
     overrides = _overrides(args.set)
-    jobs = [(n, c, overrides) for n in names for c in controllers]
+    given = list(args.case) + (load_cases(args.cases) if args.cases else [])
+    extended = args.matrix != "paper" or bool(given)
+    labels = matrix.labels_for(controllers, overrides, paper_fsmc=extended and "fsmc" in controllers)
     load = os.getloadavg()[0]
-    started = time.perf_counter()
-    results, speeds = {}, {c: [] for c in controllers}
-    with multiprocessing.Pool(args.jobs) as pool:
-        for i, (s, c, m, speed) in enumerate(pool.imap_unordered(run_case, jobs), 1):
-            results[(s, c)] = m
-            if named_scenario(s).dt_s == 0.001 and math.isfinite(speed):
-                speeds[c].append(speed)
-            print(f"\r{i}/{len(jobs)}", end="", file=sys.stderr, flush=True)
-    wall = time.perf_counter() - started
-    print(file=sys.stderr)
+    with sweep.Sweep(args.workers or args.jobs, args.scheduler) as pool:
+        left_out: list = []
+        if given:
+            names = matrix.check_cases(given, "--cases" if args.cases and not args.case else "--case")
+        else:
+            names = matrix.paper_names(parts) if args.matrix in ("paper", "both") else []
+            if args.matrix in ("extended", "both"):
+                kept, left_out = matrix.extended_matrix(pool)
+                names += [n for n in kept if all(p in n for p in parts)]
+        jobs = matrix.tasks(names, labels)
+        started = time.perf_counter()
+        done = pool.map(matrix.run_task, jobs, desc=f"{len(names)} scenarios × {len(labels)}")
+        wall, where = time.perf_counter() - started, pool.where
+    results = {(r.scenario, r.label): r for r in done}
+    speeds = {c: [r.realtime for r in done if r.label == c and r.metrics and math.isfinite(r.realtime)
+                  and load_scenario(r.scenario).dt_s == 0.001] for c in labels}
 
-    torque_limit = load_robot_config(CONFIG_DIR / "robot.yaml").motors.torque_limit_nm
-    table = summarise(results, controllers)
-    checks = check_targets(results, torque_limit) if {"fsmc", "smc"} <= set(controllers) else []
-    print("\n".join(table))
+    if not extended:
+        metrics = {k: r.metrics for k, r in results.items()}
+        torque_limit = load_robot_config(CONFIG_DIR / "robot.yaml").motors.torque_limit_nm
+        table = summarise(metrics, controllers)
+        checks = check_targets(metrics, torque_limit) if {"fsmc", "smc"} <= set(controllers) else []
+        print("\n".join(table))
+        for text, ok, detail in checks:
+            print(f"[{'PASS' if ok else 'FAIL'}] {text}: {detail}")
+        for c in controllers:
+            misses = shortfalls(metrics, c)
+            print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
+        print(f"{len(jobs)} runs in {wall:.0f} s on {where}; 1 ms runs at median "
+              + ", ".join(f"{c} {np.median(v):.0f}× " for c, v in speeds.items() if v) + "real time per process")
+        if not args.no_write and not parts:
+            write_doc(metrics, controllers, table, checks, speeds, wall, where, load)
+        return 0
+
+    checks = matrix.targets(results, names)
+    extended_names = [n for n in names if "path=" in n]
+    print("\n".join(matrix.summary(results, names, labels)))
     for text, ok, detail in checks:
-        print(f"[{'PASS' if ok else 'FAIL'}] {text}: {detail}")
-    for c in controllers:
-        misses = shortfalls(results, c)
-        print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
-    print(f"{len(jobs)} runs in {wall:.0f} s on {args.jobs} processes; 1 ms runs at median "
-          + ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v) + " real time per process")
-    if not args.no_write and not parts:
-        write_doc(results, controllers, table, checks, speeds, wall, args.jobs, load)
+        print(f"[{'n/a ' if ok is None else 'PASS' if ok else 'FAIL'}] {text}: {detail}")
+    for label in labels:
+        misses = [(n, matrix.per_case_misses(n, results[(n, label)])) for n in names]
+        misses = [(n, m) for n, m in misses if m]
+        print(f"{label}: misses a per-case target in {len(misses)} of {len(names)}"
+              + "".join(f"\n    {n}: {'; '.join(m)}" for n, m in misses[:6]))
+    print(f"{len(jobs)} runs ({len(extended_names)} extended, {len(names) - len(extended_names)} paper scenarios) "
+          f"in {wall:.0f} s on {where}; {len(left_out)} candidates left out")
+    if not args.no_write and not parts and not given:
+        extended_doc.write(results, names, labels, checks, left_out, wall, where, load, args.matrix)
+    return 0
 
 
-def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
+def write_doc(results, controllers, table, checks, speeds, wall, where, load):
     img = DOCS / "img"
     img.mkdir(parents=True, exist_ok=True)
     robot = load_robot_config(CONFIG_DIR / "robot.yaml")
@@ -178,7 +210,7 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "    .venv/bin/python benchmarks/paper_benchmark.py",
         "",
         f"{len(results)} runs ({len(results) // len(controllers)} scenarios × {len(controllers)} controllers), "
-        f"gains from `config/controllers.yaml`, {wall:.0f} s wall on {jobs} processes. Each run simulates "
+        f"gains from `config/controllers.yaml`, {wall:.0f} s wall on {where}. Each run simulates "
         "4 s with the one-period torque delay, 17-bit encoder quantisation and velocity estimated from the "
         "quantised angles. Converged window: the second half of each run. Chattering: torque total variation "
         "per second over that window.",
@@ -191,7 +223,7 @@ def write_doc(results, controllers, table, checks, speeds, wall, jobs, load):
         "",
         "Offline simulation speed of these runs at 1 ms, real time per process, median (p10): "
         + ", ".join(f"{c} {np.median(v):.0f}× ({np.percentile(v, 10):.0f}×)" for c, v in speeds.items() if v)
-        + f" (load average {load:.1f} when the runs began). {jobs} worker processes share {os.cpu_count()} vCPUs "
+        + f" (load average {load:.1f} when the runs began). The workers ({where}) share {os.cpu_count()} vCPUs "
         "with whatever else runs, so this is throughput under contention; the speed of one simulation on a core "
         "of its own is `benchmarks/bench_sim.py`'s (docs/performance.md, \"Offline simulation speed\").",
         "",

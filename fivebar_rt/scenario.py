@@ -3,7 +3,9 @@
 Named scenarios compose from config/scenarios/paper.yaml:
 fig{4,5,6}-{circle,line,lemniscate}[-2x][-dt2|-dt5][-mismatch][-payload]; the other files
 of config/scenarios/ are scenarios by their own name (`excite`, for identification).
-A scenario can also be a YAML file holding one `ScenarioConfig` mapping.
+A scenario can also be a YAML file holding one `ScenarioConfig` mapping, or a case of the extended
+matrix in its text form (`path=circle,dt=7ms,speed=2.3,...`: fivebar_rt/extended.py), whose start
+follows paper.yaml's figures and whose duration and margin are paper.yaml's.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .config import CONFIG_DIR, ConfigError, Range, checked, from_mapping, load_yaml
+from .extended import Case, case_name, is_case, parse_case
 from .sim.plant import PlantConfig
 from .trajectory import PathConfig
 
@@ -114,13 +117,32 @@ def named_scenario(name: str, path=PAPER_FILE) -> ScenarioConfig:
     )
 
 
+def case_scenario(case: Case, path=PAPER_FILE) -> ScenarioConfig:
+    """The scenario of one extended-matrix case, named by its canonical text."""
+    m = _matrix(path)
+    figure, name = m.figures[case.start], case_name(case)
+    source = f"{path} (case {name})"
+    return ScenarioConfig(
+        name=name,
+        description=figure.description,
+        path=from_mapping(PathConfig, dict(case.path_data(), ramp_s=figure.ramp_s), source, "path"),
+        start=StartConfig(offset_m=case.offset_m(), at_rest=figure.at_rest),
+        dt_s=case.dt_ms * 1e-3,
+        duration_s=m.duration_s,
+        singularity_margin=m.singularity_margin,
+        plant=from_mapping(PlantConfig, case.plant_data(), source, "plant"),
+    )
+
+
 def shipped_scenarios() -> list[str]:
     """Scenarios shipped as their own file in config/scenarios/ (`excite`), besides paper.yaml's matrix."""
     return sorted(p.stem for p in PAPER_FILE.parent.glob("*.yaml") if p != PAPER_FILE)
 
 
 def load_scenario(name_or_file: str) -> ScenarioConfig:
-    """A named scenario, or a YAML file (anything ending in .yaml/.yml or containing a '/')."""
+    """A named scenario, a YAML file (anything ending in .yaml/.yml or containing a '/'), or an extended case."""
+    if is_case(name_or_file):
+        return case_scenario(parse_case(name_or_file, "--scenario"))
     if name_or_file.endswith((".yaml", ".yml")) or "/" in name_or_file:
         return from_mapping(ScenarioConfig, load_yaml(name_or_file), name_or_file)
     if name_or_file in shipped_scenarios():

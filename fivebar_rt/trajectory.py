@@ -14,11 +14,11 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from .config import Range, checked
+from .config import Invalid, Range, checked
 from .control.base import JointReference
 from .model import FiveBar, KinematicsError, kinematics
 
-PathKind = Literal["circle", "line", "lemniscate", "point-to-point", "excite"]
+PathKind = Literal["circle", "line", "lemniscate", "point-to-point", "excite", "polyline"]
 
 
 class TrajectoryError(ValueError):
@@ -56,8 +56,13 @@ class PathConfig:
     geometry_m: tuple[float, float, float, float, float] = checked((0.310, 0.250, 0.250, 0.250, 0.250),
                                                                    Range(0.0, 2.0, "m", low_open=True),
                                                                    "a positive length, each")
+    # polyline: a closed polygon through these corners, its corners blended (see Path._polyline)
+    waypoints_m: tuple[tuple[float, float], ...] = checked((), _POINT, "a point (x, y), each")
+    corner_blend_m: float = checked(0.01, _SIZE, "a positive blend distance")   # polyline: from each corner
 
     def __post_init__(self):
+        if self.kind == "polyline":
+            _check_polyline(self.waypoints_m, self.corner_blend_m)
         if self.kind == "excite":
             if len(self.joint_sin_deg[0]) != len(self.joint_sin_deg[1]) or \
                     len(self.joint_cos_deg[0]) != len(self.joint_cos_deg[1]):
@@ -78,7 +83,11 @@ class Path:
             "lemniscate": self._lemniscate,
             "point-to-point": self._min_jerk,
             "excite": self._excite,
+            "polyline": self._polyline,
         }[config.kind]
+        if config.kind == "polyline":
+            self._corners = _polygon(config.waypoints_m)
+            self._perimeter = sum(length for _, _, length, _ in self._corners)
         if config.kind == "excite":
             self._geometry = kinematics.Geometry(*config.geometry_m)
             rad = math.radians
@@ -156,6 +165,34 @@ class Path:
         return (ls.px, ls.py, j11 * d2 + j12 * d5, j21 * d2 + j22 * d5,
                 j11 * dd2 + j12 * dd5 + cx, j21 * dd2 + j22 * dd5 + cy)
 
+    def _polyline(self, phi):
+        # Arc length σ along the closed polygon, from the middle of its first side (a straight piece).
+        # Within corner_blend_m d of a corner the velocity turns from e_in to e_out along a smoothstep in
+        # u ∈ [0, 1]: dp/dσ = e_in + (e_out − e_in)·(3u² − 2u³), so the path is C2 (its acceleration
+        # is continuous, 0 at both ends of a blend and at most 1.5·|e_out − e_in|/(2d)·σ̇² inside it),
+        # and leaves the blend at the corner + d·e_out, where the sharp polygon would be at that σ.
+        corners, d, scale = self._corners, self.config.corner_blend_m, self._perimeter / (2.0 * math.pi)
+        sigma = (phi * scale + 0.5 * corners[0][2]) % self._perimeter
+        n = len(corners)
+        for i, ((x0, y0), (ex, ey), length, start) in enumerate(corners):
+            if sigma < start + length or i == n - 1:
+                break
+        along = sigma - start
+        if d <= along <= length - d:
+            return x0 + ex * along, y0 + ey * along, ex * scale, ey * scale, 0.0, 0.0
+        if along < d:     # the blend of this side's first corner: from the previous side
+            (ix, iy), (cx, cy), (ox, oy) = corners[i - 1][1], (x0, y0), (ex, ey)
+            u = (along + d) / (2.0 * d)
+        else:             # the blend of this side's last corner: into the next side
+            (ix, iy), (cx, cy), (ox, oy) = (ex, ey), corners[(i + 1) % n][0], corners[(i + 1) % n][1]
+            u = (along - length + d) / (2.0 * d)
+        kx, ky = ox - ix, oy - iy
+        shape, dshape, ddshape = u ** 3 - 0.5 * u ** 4, 3 * u * u - 2 * u ** 3, (6 * u - 6 * u * u) / (2.0 * d)
+        bx, by = cx - d * ix, cy - d * iy
+        return (bx + 2.0 * d * (ix * u + kx * shape), by + 2.0 * d * (iy * u + ky * shape),
+                (ix + kx * dshape) * scale, (iy + ky * dshape) * scale,
+                kx * ddshape * scale * scale, ky * ddshape * scale * scale)
+
     def _min_jerk(self, t):
         c = self.config
         (x0, y0), (x1, y1) = c.start_m, c.end_m
@@ -166,6 +203,32 @@ class Path:
         ddshape = 60 * u * (1 - 3 * u + 2 * u * u) / (T * T) if 0.0 < u < 1.0 else 0.0
         dx, dy = x1 - x0, y1 - y0
         return x0 + dx * shape, y0 + dy * shape, dx * dshape, dy * dshape, dx * ddshape, dy * ddshape
+
+
+def _polygon(points) -> list[tuple[tuple[float, float], tuple[float, float], float, float]]:
+    """Each side of the closed polygon: (its first corner, unit direction, length, arc length at its start)."""
+    sides, start = [], 0.0
+    for (x0, y0), (x1, y1) in zip(points, points[1:] + points[:1]):
+        length = math.hypot(x1 - x0, y1 - y0)
+        sides.append(((x0, y0), ((x1 - x0) / length, (y1 - y0) / length), length, start))
+        start += length
+    return sides
+
+
+def _check_polyline(points, blend: float) -> None:
+    if len(points) < 3:
+        raise Invalid("waypoints_m", f"a polyline needs at least 3 corners (a closed polygon), got {len(points)}")
+    lengths = [math.hypot(x1 - x0, y1 - y0) for (x0, y0), (x1, y1) in zip(points, points[1:] + points[:1])]
+    if min(lengths) < 1e-4:
+        i = lengths.index(min(lengths))
+        raise Invalid("waypoints_m", f"corners {i} and {(i + 1) % len(points)} are less than 0.1 mm apart")
+    if 2.0 * blend > min(lengths) * (1.0 + 1e-9):   # a rotated polygon's sides carry rounding
+        raise Invalid("corner_blend_m", f"expected at most half the shortest side ({0.5 * min(lengths):.4g} m), "
+                                        f"got {blend:g}: the blends of two corners would overlap")
+    sides = _polygon(points)
+    for (_, e_in, _, _), (_, e_out, _, _) in zip(sides[-1:] + sides[:-1], sides):
+        if e_in[0] * e_out[0] + e_in[1] * e_out[1] < -0.99:     # turns by more than ≈ 172°
+            raise Invalid("waypoints_m", "a corner turns back on its side (more than 172°): not a corner to blend")
 
 
 def point_to_point(start, end, speed_mps: float) -> Path:

@@ -300,4 +300,4 @@ def write_doc(results, controllers, table, checks, speeds, wall, where, load):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -168,7 +168,7 @@ class CaseResult:
     scenario: str
     label: str                          # the controller's label (ctc, smc, fsmc, fsmc-paper, …)
     metrics: TrackingMetrics | None     # None: diverged
-    clipped_after_pct: float            # % of cycles with a clipped torque once within 1 mm for good
+    clipped_after_pct: float | None     # % of cycles with a clipped torque once within 1 mm for good (None: never)
     error: str = ""
     realtime: float = field(default=math.nan, compare=False)   # simulated / wall time: not a result
 
@@ -187,11 +187,11 @@ def run_task(task) -> CaseResult:
     try:
         run = simulate(robot_config(), controllers, scenario, controller)
     except SimulationDiverged as exc:
-        return CaseResult(scenario_name, label, None, math.nan, str(exc))
+        return CaseResult(scenario_name, label, None, None, str(exc))
     metrics = tracking_metrics(run.data)
     t = run.data["t"]
     after = t >= metrics.time_to_1mm_s
-    clipped = float(100.0 * np.mean(run.data["saturated"][after] != 0)) if after.any() else math.nan
+    clipped = float(100.0 * np.mean(run.data["saturated"][after] != 0)) if after.any() else None
     return CaseResult(scenario_name, label, metrics, clipped, realtime=run.realtime_factor)
 
 
@@ -246,7 +246,7 @@ def per_case_misses(name: str, r: CaseResult) -> list[str]:
     reach = REACH_PAPER_S if is_offset(name) and "path=" not in name else REACH_S
     if m.time_to_1mm_s > reach:
         out.append(f"{m.time_to_1mm_s:.3f} s to within 1 mm > {reach} s")
-    if r.clipped_after_pct > CLIPPED_PCT:
+    if r.clipped_after_pct is not None and r.clipped_after_pct > CLIPPED_PCT:
         out.append(f"torque clipped in {r.clipped_after_pct:.1f} % of cycles after convergence")
     return out
 
@@ -280,7 +280,7 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
     out.append((f"within 1 mm in ≤ {REACH_S} s in every case", _worst(reach.values()) <= REACH_S,
                 f"worst {_worst(reach.values()):.3f} s"))
     # a run never within 1 mm for good has no "after convergence": it fails this target too
-    clipped = [r.clipped_after_pct if r.metrics and math.isfinite(r.clipped_after_pct) else inf for r in fsmc.values()]
+    clipped = [inf if r.clipped_after_pct is None else r.clipped_after_pct for r in fsmc.values()]
     out.append((f"torque clipped in ≤ {CLIPPED_PCT:g} % of cycles after convergence", _worst(clipped) <= CLIPPED_PCT,
                 f"worst {_worst(clipped):.2f} %"))
     ratios = []
@@ -316,11 +316,11 @@ def summary(results: dict[tuple[str, str], CaseResult], names: list[str], labels
             "|---|---|---|---|---|---|---|---|---|"]
     for label in labels:
         rs = [results[(n, label)] for n in names if (n, label) in results]
-        ok = [r for r in rs if r.metrics]
-        rms = [r.metrics.converged_rms_mm for r in ok]
-        reach = [r.metrics.time_to_1mm_s for r in ok if is_offset(r.scenario)]
-        tv = [r.metrics.chattering_nm_per_s for r in ok]
-        clipped = [r.clipped_after_pct for r in ok if math.isfinite(r.clipped_after_pct)]
+        ok = [(r.scenario, r.metrics) for r in rs if r.metrics is not None]
+        rms = [m.converged_rms_mm for _, m in ok]
+        reach = [m.time_to_1mm_s for n, m in ok if is_offset(n)]
+        tv = [m.chattering_nm_per_s for _, m in ok]
+        clipped = [r.clipped_after_pct for r in rs if r.clipped_after_pct is not None]
         meets = sum(not per_case_misses(r.scenario, r) for r in rs)
         rows.append(f"| {label} | {sum(r.converged for r in rs)}/{len(rs)} | {_median(rms):.3f} | {_worst(rms):.3f} | "
                     f"{_median(reach):.3f} / {_worst(reach):.3f} | {_median(tv):.1f} | {_worst(clipped):.2f} | "

@@ -79,8 +79,9 @@ class Sweep:
     def _map_cluster(self, fn, tasks: Sequence, bar) -> list:
         from distributed import as_completed
         futures = self._client.map(fn, tasks, pure=False)
-        for _ in as_completed(futures):
-            bar.update()
+        with self._client.as_current():     # as_completed asks for the current client
+            for _ in as_completed(futures):
+                bar.update()
         return self._client.gather(futures)
 
 

@@ -174,9 +174,8 @@ class Path:
         corners, d, scale = self._corners, self.config.corner_blend_m, self._perimeter / (2.0 * math.pi)
         sigma = (phi * scale + 0.5 * corners[0][2]) % self._perimeter
         n = len(corners)
-        for i, ((x0, y0), (ex, ey), length, start) in enumerate(corners):
-            if sigma < start + length or i == n - 1:
-                break
+        i = next((k for k, side in enumerate(corners) if sigma < side[3] + side[2]), n - 1)
+        (x0, y0), (ex, ey), length, start = corners[i]
         along = sigma - start
         if d <= along <= length - d:
             return x0 + ex * along, y0 + ey * along, ex * scale, ey * scale, 0.0, 0.0

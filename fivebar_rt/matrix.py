@@ -251,6 +251,10 @@ def per_case_misses(name: str, r: CaseResult) -> list[str]:
     return out
 
 
+def _rms(r: CaseResult) -> float:
+    return r.metrics.converged_rms_mm if r.metrics is not None else math.inf
+
+
 def _worst(values) -> float:
     values = list(values)
     return max(values) if values else math.nan
@@ -262,7 +266,7 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
     get = {label: {n: results[(n, label)] for n in names if (n, label) in results}
            for label in ("fsmc", "smc", "fsmc-paper")}
     fsmc = get["fsmc"]
-    rms = {n: r.metrics.converged_rms_mm if r.metrics else inf for n, r in fsmc.items()}
+    rms = {n: _rms(r) for n, r in fsmc.items()}
     out: list[tuple[str, bool | None, str]] = []
     conv = sum(r.converged for r in fsmc.values())
     out.append(("every case converges (≤ 1 mm over the second half)", conv == len(fsmc), f"{conv}/{len(fsmc)}"))
@@ -293,7 +297,7 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
     smc = get["smc"]
     if smc:
         both = [n for n in fsmc if n in smc]
-        srms = {n: smc[n].metrics.converged_rms_mm if smc[n].metrics else inf for n in both}
+        srms = {n: _rms(smc[n]) for n in both}
         worst_ratio = _worst(rms[n] for n in both) / _worst(srms.values())
         med = float(np.median([rms[n] / srms[n] for n in both if srms[n] > 0])) if both else math.nan
         out.append(("worst-case RMS ≤ 0.8× SMC's", worst_ratio <= 0.8,
@@ -302,7 +306,7 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
     paper = get["fsmc-paper"]
     if paper:
         both = [n for n in fsmc if n in paper]
-        prms = _worst(paper[n].metrics.converged_rms_mm if paper[n].metrics else inf for n in both)
+        prms = _worst(_rms(paper[n]) for n in both)
         w = _worst(rms[n] for n in both)
         out.append(("worst-case RMS ≥ 30 % below the paper's FSMC (add-ons off)", w <= 0.7 * prms,
                     f"{w:.3f} vs {prms:.3f} mm ({(1 - w / prms) * 100 if math.isfinite(prms) and prms else math.nan:.0f} % lower)"))

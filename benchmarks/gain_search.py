@@ -1,0 +1,187 @@
+"""A gain search for one controller over a scenario matrix: how its single gain set is found.
+
+    .venv/bin/python benchmarks/gain_search.py --controller fsmc --matrix both --budget 40
+    .venv/bin/python benchmarks/gain_search.py --controller smc --matrix extended --filter start=fig5 --budget 10
+    .venv/bin/python benchmarks/gain_search.py --controller fsmc --gain kf_nm=2:3.8 --gain lambda_per_s=20:45 \\
+        --case 'path=rectangle,dt=8ms,speed=2' --case 'dt=10ms,payload=1.8kg' --scheduler tcp://127.0.0.1:8786
+
+Method: a compass (pattern) search in log space, deterministic. From the gains in config/controllers.yaml
+(with any --set), every poll tries each searched gain × (1 + step) and ÷ (1 + step), clipped to its declared
+range (defaults in RANGES, or --gain KEY=LOW:HIGH), all of them over every case in one sweep (cases × candidates
+as independent tasks through fivebar_rt/sweep.py: local processes or --scheduler). The best candidate is taken
+if it lowers the cost; otherwise the step halves. It stops when --budget gain sets have been evaluated or the
+step is below --min-step. Values are rounded to 4 significant digits before they run, so the printed set is
+exactly the one measured.
+
+Cost (lower is better), from issue 12's targets, each figure over all the cases:
+
+    cases missing a per-case target (converged ≤ 1 mm, RMS ≤ 0.5 mm, within 1 mm in ≤ 1 s / ≤ 0.4 s for the
+    paper's 13 cm starts, ≤ 2 % clipped after convergence)  +  worst RMS / 0.5 mm  +  worst time to 1 mm / 1 s
+    +  worst % clipped after convergence / 2 %
+
+a diverged case counting as RMS 50 mm and 4 s (the run's length). Prints the best gain set as YAML, ready for
+config/controllers.yaml. Held-back cases come from the same ranges: tune on a matrix, then check on others.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+
+import yaml
+
+from fivebar_rt import matrix, sweep
+from fivebar_rt.config import ConfigError
+from fivebar_rt.control.build import CONTROLLER_NAMES, with_overrides
+from fivebar_rt.extended import load_cases
+
+# The gains searched by default and their ranges (log-space steps: every bound positive). Keys a law does
+# not have (the fuzzy law is being redesigned) are skipped; --gain adds or replaces.
+RANGES = {
+    "ctc": {"lambda_per_s": (5.0, 120.0)},
+    "smc": {"lambda_per_s": (10.0, 80.0), "k_nm": (0.5, 3.8), "phi_radps": (0.2, 6.0),
+            "approach_speed_radps": (0.5, 6.0)},
+    "fsmc": {"lambda_per_s": (10.0, 80.0), "kf_nm": (0.5, 3.8), "s_range_radps": (0.3, 10.0),
+             "sdot_range_radps2": (10.0, 1e5), "sdot_filter_hz": (0.5, 100.0), "approach_speed_radps": (0.5, 6.0)},
+}
+DIVERGED_RMS_MM, DIVERGED_S = 50.0, 4.0
+
+
+def cost(results: list[matrix.CaseResult]) -> tuple[float, int]:
+    """(the cost above, the number of cases missing a per-case target)."""
+    misses = sum(bool(matrix.per_case_misses(r.scenario, r)) for r in results)
+    rms = max(min(r.metrics.converged_rms_mm, DIVERGED_RMS_MM) if r.metrics else DIVERGED_RMS_MM for r in results)
+    reach = max(min(r.metrics.time_to_1mm_s, DIVERGED_S) if r.metrics else DIVERGED_S for r in results)
+    clipped = max((r.clipped_after_pct if r.clipped_after_pct is not None else 100.0) for r in results)
+    return misses + rms / matrix.RMS_MM + reach / matrix.REACH_S + clipped / matrix.CLIPPED_PCT, misses
+
+
+def _round(value: float) -> float:
+    return float(f"{value:.4g}")
+
+
+def _ranges(controller: str, gains, given: list[str]) -> dict[str, tuple[float, float]]:
+    fields = {f.name for f in dataclasses.fields(gains)}
+    ranges = {k: v for k, v in RANGES[controller].items() if k in fields}
+    for text in given:
+        key, _, span = text.partition("=")
+        low, _, high = span.partition(":")
+        if key not in fields:
+            raise ConfigError("--gain", key, f"unknown gain of {controller} (expected one of: {', '.join(sorted(fields))})")
+        try:
+            lo, hi = float(low), float(high)
+        except ValueError:
+            raise ConfigError("--gain", key, f"expected KEY=LOW:HIGH with two numbers, got {span!r}") from None
+        if not 0.0 < lo < hi:
+            raise ConfigError("--gain", key, f"expected 0 < LOW < HIGH (log-space steps), got {lo:g}:{hi:g}")
+        ranges[key] = (lo, hi)
+    if not ranges:
+        raise ConfigError("--gain", "", f"no gain of {controller} to search: give --gain KEY=LOW:HIGH")
+    return ranges
+
+
+def search(pool, names, controller, base: dict[str, float], fixed: dict[str, str], ranges, budget: int,
+           step: float, min_step: float, log=print):
+    """(best gains, its cost, its results, evaluations): the compass search described above."""
+    def evaluate(points: list[dict[str, float]]) -> list[tuple[float, int, list]]:
+        labels = {f"#{i}": (controller, {**fixed, **{k: repr(v) for k, v in p.items()}}) for i, p in enumerate(points)}
+        done = pool.map(matrix.run_task, matrix.tasks(names, labels), desc=f"{len(points)} gain sets × {len(names)} cases")
+        return [(*cost(rs), rs) for rs in ([r for r in done if r.label == label] for label in labels)]
+
+    current = {k: _round(min(max(v, ranges[k][0]), ranges[k][1])) for k, v in base.items()}
+    (best_cost, misses, best_results), = evaluate([current])
+    used = 1
+    log(f"start: cost {best_cost:.3f} ({misses} cases miss a target): {current}")
+    while used < budget and step >= min_step:
+        polls = []
+        for key, (low, high) in ranges.items():
+            for factor in (1.0 + step, 1.0 / (1.0 + step)):
+                value = _round(min(max(current[key] * factor, low), high))
+                if value != current[key] and {**current, key: value} not in polls:
+                    polls.append({**current, key: value})
+        polls = polls[:budget - used]
+        if not polls:
+            step /= 2.0
+            continue
+        scored = evaluate(polls)
+        used += len(polls)
+        i = min(range(len(polls)), key=lambda j: scored[j][0])
+        if scored[i][0] < best_cost:
+            changed = {k: v for k, v in polls[i].items() if v != current[k]}
+            current, (best_cost, misses, best_results) = polls[i], scored[i]
+            log(f"{used} evaluated: cost {best_cost:.3f} ({misses} miss) with {changed}")
+        else:
+            step /= 2.0
+            log(f"{used} evaluated: no better neighbour, step → {step:.3g}")
+    return current, best_cost, best_results, used
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--controller", choices=CONTROLLER_NAMES, required=True)
+    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default="paper")
+    parser.add_argument("--filter", default="", help="only scenarios whose name contains all these comma-separated parts")
+    parser.add_argument("--case", action="append", default=[], metavar="KEY=VALUE,...",
+                        help="search over this extended case (instead of a matrix); repeatable")
+    parser.add_argument("--cases", metavar="FILE.yaml", help="search over the extended cases of this YAML file")
+    parser.add_argument("--gain", action="append", default=[], metavar="KEY=LOW:HIGH",
+                        help="search this gain in this range (adds to or replaces the defaults)")
+    parser.add_argument("--only", default="", help="search only these comma-separated gains")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a fixed gain override")
+    parser.add_argument("--budget", type=int, default=30, help="gain sets to evaluate, the start included (default 30)")
+    parser.add_argument("--step", type=float, default=0.4, help="first relative step (default 0.4: ×1.4 and ÷1.4)")
+    parser.add_argument("--min-step", type=float, default=0.05)
+    sweep.add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, sweep.SweepError) as exc:
+        print(f"gain_search: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    if args.budget < 1:
+        raise ConfigError("--budget", "", f"expected at least 1, got {args.budget}")
+    controllers = matrix.controllers_config()
+    fixed = dict(pair.partition("=")[::2] for pair in args.set)
+    gains = getattr(with_overrides(controllers, args.controller, fixed), args.controller) if fixed else \
+        getattr(controllers, args.controller)
+    ranges = _ranges(args.controller, gains, args.gain)
+    if args.only:
+        keep = args.only.split(",")
+        unknown = [k for k in keep if k not in ranges]
+        if unknown:
+            raise ConfigError("--only", ",".join(unknown), f"not among the searched gains ({', '.join(ranges)})")
+        ranges = {k: ranges[k] for k in keep}
+    parts = [p for p in args.filter.split(",") if p]
+    given = list(args.case) + (load_cases(args.cases) if args.cases else [])
+    started = time.perf_counter()
+    with sweep.Sweep(args.workers, args.scheduler) as pool:
+        if given:
+            names = matrix.check_cases(given)
+        else:
+            names = matrix.paper_names(parts) if args.matrix in ("paper", "both") else []
+            if args.matrix in ("extended", "both"):
+                names += [n for n in matrix.extended_matrix(pool)[0] if all(p in n for p in parts)]
+        if not names:
+            raise ConfigError("--filter", args.filter, "no scenario matches")
+        base = {k: float(getattr(gains, k)) for k in ranges}
+        best, best_cost, results, used = search(pool, names, args.controller, base, fixed, ranges, args.budget,
+                                                args.step, args.min_step, log=lambda text: print(text, flush=True))
+        where = pool.where
+    tuned = with_overrides(controllers, args.controller, {**fixed, **{k: repr(v) for k, v in best.items()}})
+    section = dataclasses.asdict(getattr(tuned, args.controller))
+    section = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
+    misses = [r for r in results if matrix.per_case_misses(r.scenario, r)]
+    print(f"# gain_search.py --controller {args.controller}: cost {best_cost:.3f} over {len(names)} cases "
+          f"({len(misses)} miss a target), {used} gain sets in {time.perf_counter() - started:.0f} s on {where}")
+    print(f"# searched: {', '.join(f'{k} in [{lo:g}, {hi:g}]' for k, (lo, hi) in ranges.items())}")
+    print(yaml.safe_dump({args.controller: section}, sort_keys=False, allow_unicode=True), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -170,7 +170,7 @@ def run(args) -> int:
             misses = shortfalls(metrics, c)
             print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
         print(f"{len(jobs)} runs in {wall:.0f} s on {where}; 1 ms runs at median "
-              + ", ".join(f"{c} {np.median(v):.0f}× " for c, v in speeds.items() if v) + "real time per process")
+              + ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v) + " real time per process")
         if not args.no_write and not parts:
             write_doc(metrics, controllers, table, checks, speeds, wall, where, load)
         return 0

@@ -12,13 +12,18 @@ from pathlib import Path
 
 from fivebar_rt import matrix
 from fivebar_rt.control.build import with_overrides
-from fivebar_rt.extended import CHOICES, KEYS, Case
+from fivebar_rt.extended import CHOICES, KEYS, Case, parse_case
 from fivebar_rt.replay import plot_run
 from fivebar_rt.scenario import load_scenario
 from fivebar_rt.simulate import SimulationDiverged, simulate
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 WORST_PLOTS = 3     # FSMC's worst extended cases by RMS, each plotted for every controller
+GROUPS = (("dt 1–3 ms", lambda c: c.dt_ms <= 3), ("dt 4–6 ms", lambda c: 3 < c.dt_ms <= 6),
+          ("dt 7–10 ms", lambda c: c.dt_ms > 6), ("speed < 2×", lambda c: c.speed < 2), ("speed ≥ 2×", lambda c: c.speed >= 2),
+          ("payload < 1 kg", lambda c: c.payload_kg < 1), ("payload ≥ 1 kg", lambda c: c.payload_kg >= 1),
+          ("start on the path (fig4)", lambda c: c.start == "fig4"), ("13 cm start (fig5, fig6)", lambda c: c.start != "fig4"),
+          *((f"path {k}", (lambda k: lambda c: c.path == k)(k)) for k in ("circle", "line", "lemniscate", "rectangle")))
 
 
 def _ranges() -> list[str]:
@@ -67,7 +72,9 @@ def write(results, names, labels, checks, left_out, wall, where, load, which) ->
         f"{wall:.0f} s wall on {where}. `fsmc-paper` is the fuzzy SMC with every add-on off "
         f"(`matrix.paper_law_overrides`: {', '.join(f'{k} = {v}' for k, v in matrix.paper_law_overrides(gains).items())}), "
         "the issue's \"paper's FSMC\". Each run simulates 4 s as the paper benchmark does (one-period torque delay, "
-        "17-bit quantisation, speed observer); converged window: the second half of the run.",
+        "17-bit quantisation, speed observer); converged window: the second half of the run. The cases run as "
+        "independent tasks through `fivebar_rt/sweep.py` (add `--scheduler tcp://HOST:PORT` for a Dask cluster: "
+        "the same numbers; wall time local vs a LocalCluster: [sweep.md](sweep.md)).",
         "",
         "## The matrix",
         "",
@@ -112,6 +119,15 @@ def write(results, names, labels, checks, left_out, wall, where, load, which) ->
         "≤ 1 s (≤ 0.4 s for the paper's 13 cm starts), torque clipped in ≤ 2 % of the cycles after that.",
         "",
     ]
+    lines += ["### Where the misses are (extended cases missing a per-case target / cases in the group)", "",
+              "| group | cases | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+    for group, test in GROUPS:
+        members = [n for n in extended if test(parse_case(n))]
+        if members:
+            lines.append(f"| {group} | {len(members)} | " + " | ".join(
+                str(sum(bool(matrix.per_case_misses(n, results[(n, label)])) for n in members if (n, label) in results))
+                for label in labels) + " |")
+    lines.append("")
     for label in labels:
         misses = [(n, matrix.per_case_misses(n, results[(n, label)])) for n in names if (n, label) in results]
         misses = [(n, m) for n, m in misses if m]

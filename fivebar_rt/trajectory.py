@@ -1,6 +1,7 @@
 """Task-space paths, their timing, and the joint references they give.
 
-A path is a curve p(φ) with analytic dp/dφ and d²p/dφ²; the phase φ(t)
+A path is a curve p(φ) with analytic dp/dφ and d²p/dφ² (a `polyline`: a closed polygon
+whose corners are blended so the acceleration stays continuous); the phase φ(t)
 advances at the path's rate times `speed`, optionally ramped up from rest
 with a smoothstep so the reference starts with zero velocity. Joint
 references come from inverse kinematics with analytic derivatives:

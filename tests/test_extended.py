@@ -194,3 +194,14 @@ def test_a_polyline_config_is_checked(changes, message):
     with pytest.raises(ConfigError, match=message):
         from_mapping(PathConfig, dict(RECT, **changes), "test")
 
+
+
+def test_the_benchmark_runs_a_held_back_case_and_judges_it():
+    proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", "--case", "dt=10ms,path=line,angle=45",
+                           "--controllers", "fsmc", "--workers", "1"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    assert "| fsmc | " in out and "| fsmc-paper | " in out
+    assert "[PASS] every case converges" in out or "[FAIL] every case converges" in out
+    assert "2 runs (1 extended, 0 paper scenarios)" in out

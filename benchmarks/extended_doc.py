@@ -23,7 +23,8 @@ GROUPS = (("dt 1–3 ms", lambda c: c.dt_ms <= 3), ("dt 4–6 ms", lambda c: 3 <
           ("dt 7–10 ms", lambda c: c.dt_ms > 6), ("speed < 2×", lambda c: c.speed < 2), ("speed ≥ 2×", lambda c: c.speed >= 2),
           ("payload < 1 kg", lambda c: c.payload_kg < 1), ("payload ≥ 1 kg", lambda c: c.payload_kg >= 1),
           ("start on the path (fig4)", lambda c: c.start == "fig4"), ("13 cm start (fig5, fig6)", lambda c: c.start != "fig4"),
-          *((f"path {k}", (lambda k: lambda c: c.path == k)(k)) for k in ("circle", "line", "lemniscate", "rectangle")))
+          ("path circle", lambda c: c.path == "circle"), ("path line", lambda c: c.path == "line"),
+          ("path lemniscate", lambda c: c.path == "lemniscate"), ("path rectangle", lambda c: c.path == "rectangle"))
 
 
 def _ranges() -> list[str]:

@@ -17,6 +17,7 @@ import dataclasses
 import datetime
 import math
 import os
+import pickle
 import platform
 import sys
 import time
@@ -125,6 +126,8 @@ def main(argv=None):
     sweep.add_arguments(parser)
     parser.add_argument("--jobs", type=int, help="the same as --workers (kept for old scripts)")
     parser.add_argument("--no-write", action="store_true", help="print only; don't write docs/")
+    parser.add_argument("--save", metavar="FILE.pickle", help="keep the extended run's results here (for --load)")
+    parser.add_argument("--load", metavar="FILE.pickle", help="judge and write the results --save kept: no run")
     args = parser.parse_args(argv)
     try:
         return run(args)
@@ -140,6 +143,10 @@ def run(args) -> int:
     given = list(args.case) + (load_cases(args.cases) if args.cases else [])
     extended = args.matrix != "paper" or bool(given)
     labels = matrix.labels_for(controllers, overrides, paper_fsmc=extended and "fsmc" in controllers)
+    if args.load:
+        with open(args.load, "rb") as f:
+            done, names, left_out, wall, where, load = pickle.load(f)
+        return judge(args, labels, done, names, left_out, wall, where, load, parts, given)
     load = os.getloadavg()[0]
     with sweep.Sweep(args.workers or args.jobs, args.scheduler) as pool:
         left_out: list = []
@@ -154,6 +161,15 @@ def run(args) -> int:
         started = time.perf_counter()
         done = pool.map(matrix.run_task, jobs, desc=f"{len(names)} scenarios × {len(labels)}")
         wall, where = time.perf_counter() - started, pool.where
+    if args.save:
+        with open(args.save, "wb") as f:
+            pickle.dump((done, names, left_out, wall, where, load), f)
+    return judge(args, labels, done, names, left_out, wall, where, load, parts, given)
+
+
+def judge(args, labels, done, names, left_out, wall, where, load, parts, given) -> int:
+    controllers = [c for c in labels if c != "fsmc-paper"]
+    extended = args.matrix != "paper" or bool(given)
     results = {(r.scenario, r.label): r for r in done}
     speeds = {c: [r.realtime for r in done if r.label == c and r.metrics and math.isfinite(r.realtime)
                   and load_scenario(r.scenario).dt_s == 0.001] for c in labels}
@@ -169,7 +185,7 @@ def run(args) -> int:
         for c in controllers:
             misses = shortfalls(metrics, c)
             print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
-        print(f"{len(jobs)} runs in {wall:.0f} s on {where}; 1 ms runs at median "
+        print(f"{len(done)} runs in {wall:.0f} s on {where}; 1 ms runs at median "
               + ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v) + " real time per process")
         if not args.no_write and not parts:
             write_doc(metrics, controllers, table, checks, speeds, wall, where, load)
@@ -185,7 +201,7 @@ def run(args) -> int:
         misses = [(n, m) for n, m in misses if m]
         print(f"{label}: misses a per-case target in {len(misses)} of {len(names)}"
               + "".join(f"\n    {n}: {'; '.join(m)}" for n, m in misses[:6]))
-    print(f"{len(jobs)} runs ({len(extended_names)} extended, {len(names) - len(extended_names)} paper scenarios) "
+    print(f"{len(done)} runs ({len(extended_names)} extended, {len(names) - len(extended_names)} paper scenarios) "
           f"in {wall:.0f} s on {where}; {len(left_out)} candidates left out")
     if not args.no_write and not parts and not given:
         extended_doc.write(results, names, labels, checks, left_out, wall, where, load, args.matrix)

@@ -281,12 +281,16 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
     out.append((f"13 cm → within 1 mm in ≤ {REACH_PAPER_S} s (paper matrix)",
                 (_worst(paper_reach) <= REACH_PAPER_S) if paper_reach else None,
                 f"worst {_worst(paper_reach):.3f} s" if paper_reach else "no such case here"))
+    never = sum(not math.isfinite(v) for v in reach.values())
+    finite = [v for v in reach.values() if math.isfinite(v)]
     out.append((f"within 1 mm in ≤ {REACH_S} s in every case", _worst(reach.values()) <= REACH_S,
-                f"worst {_worst(reach.values()):.3f} s"))
+                f"worst {_worst(finite):.3f} s of the {len(finite)} runs that get there; {never} never stay within 1 mm"))
     # a run never within 1 mm for good has no "after convergence": it fails this target too
-    clipped = [inf if r.clipped_after_pct is None else r.clipped_after_pct for r in fsmc.values()]
-    out.append((f"torque clipped in ≤ {CLIPPED_PCT:g} % of cycles after convergence", _worst(clipped) <= CLIPPED_PCT,
-                f"worst {_worst(clipped):.2f} %"))
+    clipped = [r.clipped_after_pct for r in fsmc.values() if r.clipped_after_pct is not None]
+    out.append((f"torque clipped in ≤ {CLIPPED_PCT:g} % of cycles after convergence",
+                _worst(clipped) <= CLIPPED_PCT and len(clipped) == len(fsmc),
+                f"worst {_worst(clipped):.2f} % over the {len(clipped)} runs within 1 mm for good "
+                f"({len(fsmc) - len(clipped)} never are: they fail it too)"))
     ratios = []
     for fast, slow in rate_pairs(fsmc):
         a, b = fsmc[fast].metrics, fsmc[slow].metrics
@@ -308,8 +312,13 @@ def targets(results: dict[tuple[str, str], CaseResult], names: list[str]) -> lis
         both = [n for n in fsmc if n in paper]
         prms = _worst(_rms(paper[n]) for n in both)
         w = _worst(rms[n] for n in both)
+        diverged = sum(paper[n].metrics is None for n in both)
+        ran = [n for n in both if paper[n].metrics is not None and fsmc[n].metrics is not None]
+        w_ran, p_ran = _worst(rms[n] for n in ran), _worst(_rms(paper[n]) for n in ran)
         out.append(("worst-case RMS ≥ 30 % below the paper's FSMC (add-ons off)", w <= 0.7 * prms,
-                    f"{w:.3f} vs {prms:.3f} mm ({(1 - w / prms) * 100 if math.isfinite(prms) and prms else math.nan:.0f} % lower)"))
+                    f"{w:.3f} mm vs {prms:.3f} mm" + (f" (the paper's FSMC diverges in {diverged}; where both run: "
+                                                      f"{w_ran:.3f} vs {p_ran:.3f} mm, {(1 - w_ran / p_ran) * 100:.0f} % lower)"
+                                                      if diverged else f", {(1 - w / prms) * 100:.0f} % lower")))
     return out
 
 

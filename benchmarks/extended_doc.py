@@ -129,6 +129,16 @@ def write(results, names, labels, checks, left_out, wall, where, load, which) ->
                 str(sum(bool(matrix.per_case_misses(n, results[(n, label)])) for n in members if (n, label) in results))
                 for label in labels) + " |")
     lines.append("")
+    if "fsmc" in labels:
+        rates = []
+        for group, test in GROUPS:
+            members = [n for n in extended if test(parse_case(n)) and (n, "fsmc") in results]
+            if members:
+                rates.append((sum(bool(matrix.per_case_misses(n, results[(n, "fsmc")])) for n in members) / len(members),
+                              group))
+        rates.sort(reverse=True)
+        lines += ["FSMC misses most often in: " + ", ".join(f"{g} ({r:.0%} of them)" for r, g in rates[:3])
+                  + "; least often in: " + ", ".join(f"{g} ({r:.0%})" for r, g in rates[-2:]) + ".", ""]
     for label in labels:
         misses = [(n, matrix.per_case_misses(n, results[(n, label)])) for n in names if (n, label) in results]
         misses = [(n, m) for n, m in misses if m]

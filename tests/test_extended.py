@@ -205,3 +205,21 @@ def test_the_benchmark_runs_a_held_back_case_and_judges_it():
     assert "| fsmc | " in out and "| fsmc-paper | " in out
     assert "[PASS] every case converges" in out or "[FAIL] every case converges" in out
     assert "2 runs (1 extended, 0 paper scenarios)" in out
+
+
+def test_simulate_and_check_config_take_a_case_and_a_polyline(tmp_path, capsys):
+    from fivebar_rt import cli
+    assert cli.main(["simulate", "--scenario", "path=rectangle,size=40mm,corner=15mm,turn=cw,dt=10ms",
+                     "--controller", "smc"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("scenario path=rectangle,size=40mm,corner=15mm,turn=cw,dt=10ms: ") and "dt = 10 ms" in out
+    assert cli.main(["simulate", "--scenario", "path=rectangle,dt=12ms"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "fivebar-rt: error: --scenario: dt_ms: expected a control period in [1, 10] ms, got 12"]
+    scenario = tmp_path / "square.yaml"
+    scenario.write_text("name: square\npath: {kind: polyline, waypoints_m: [[0.12, 0.34], [0.19, 0.34], [0.19, 0.41], "
+                        "[0.12, 0.41]], corner_blend_m: 0.02}\n")
+    assert cli.main(["check-config", str(scenario)]) == 0
+    scenario.write_text(scenario.read_text().replace("0.02}", "0.05}"))
+    assert cli.main(["check-config", str(scenario)]) == 2
+    assert "path.corner_blend_m: expected at most half the shortest side (0.035 m), got 0.05" in capsys.readouterr().err

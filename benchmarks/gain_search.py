@@ -19,7 +19,8 @@ Cost (lower is better), from issue 12's targets, each figure over all the cases:
     paper's 13 cm starts, ≤ 2 % clipped after convergence)  +  worst RMS / 0.5 mm  +  worst time to 1 mm / 1 s
     +  worst % clipped after convergence / 2 %
 
-a diverged case counting as RMS 50 mm and 4 s (the run's length). Prints the best gain set as YAML, ready for
+a diverged case counting as RMS 50 mm and 4 s (the run's length). One full poll takes 2 × (gains searched)
+evaluations: give --budget at least 1 + that. Prints the best gain set as YAML, ready for
 config/controllers.yaml. Held-back cases come from the same ranges: tune on a matrix, then check on others.
 """
 from __future__ import annotations
@@ -53,7 +54,8 @@ def cost(results: list[matrix.CaseResult]) -> tuple[float, int]:
     misses = sum(bool(matrix.per_case_misses(r.scenario, r)) for r in results)
     rms = max(min(r.metrics.converged_rms_mm, DIVERGED_RMS_MM) if r.metrics else DIVERGED_RMS_MM for r in results)
     reach = max(min(r.metrics.time_to_1mm_s, DIVERGED_S) if r.metrics else DIVERGED_S for r in results)
-    clipped = max((r.clipped_after_pct if r.clipped_after_pct is not None else 100.0) for r in results)
+    # over the runs that converge (one that never does is counted by the first two terms already)
+    clipped = max((r.clipped_after_pct for r in results if r.clipped_after_pct is not None), default=0.0)
     return misses + rms / matrix.RMS_MM + reach / matrix.REACH_S + clipped / matrix.CLIPPED_PCT, misses
 
 

@@ -25,6 +25,7 @@ def main(argv=None) -> int:
     parser.add_argument("--filter", default="fig5", help="paper scenarios whose name contains all these parts")
     parser.add_argument("--controllers", default="ctc,smc,fsmc")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--rounds", type=int, default=2, help="local, then cluster, this many times")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -35,23 +36,24 @@ def main(argv=None) -> int:
     names = matrix.paper_names([p for p in args.filter.split(",") if p])
     tasks = matrix.tasks(names, matrix.labels_for(args.controllers.split(","), {}, paper_fsmc=False))
     load = os.getloadavg()[0]
-    started = time.perf_counter()
-    with sweep.Sweep(args.workers) as pool:
-        ready = time.perf_counter()
-        local = pool.map(matrix.run_task, tasks, desc="local processes")
-    local_wall, local_start = time.perf_counter() - ready, ready - started
-    started = time.perf_counter()
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
-        with sweep.Sweep(scheduler=cluster.scheduler_address) as pool:
-            ready = time.perf_counter()
-            remote = pool.map(matrix.run_task, tasks, desc="LocalCluster")
-        cluster_wall, cluster_start = time.perf_counter() - ready, ready - started
-    same = local == remote
-    rows = [f"| local processes (`--workers {args.workers}`) | {local_start:.1f} | {local_wall:.1f} | "
-            f"{local_wall / len(tasks) * 1e3:.0f} |",
-            f"| Dask LocalCluster, {args.workers} worker processes × 1 thread (`--scheduler`) | {cluster_start:.1f} | "
-            f"{cluster_wall:.1f} | {cluster_wall / len(tasks) * 1e3:.0f} |"]
+    rows, same = [], True
+    for round_ in range(1, args.rounds + 1):     # alternated: the machine's other load drifts
+        started = time.perf_counter()
+        with sweep.Sweep(args.workers) as pool:
+            local = pool.map(matrix.run_task, tasks, desc="local processes")
+        local_wall = time.perf_counter() - started
+        started = time.perf_counter()
+        with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster:
+            with sweep.Sweep(scheduler=cluster.scheduler_address) as pool:
+                ready = time.perf_counter()
+                remote = pool.map(matrix.run_task, tasks, desc="LocalCluster")
+            cluster_wall, cluster_start = time.perf_counter() - ready, ready - started
+        same = same and local == remote
+        rows += [f"| {round_} | local processes (`--workers {args.workers}`) | — | {local_wall:.1f} | "
+                 f"{local_wall / len(tasks) * 1e3:.0f} |",
+                 f"| {round_} | Dask LocalCluster, {args.workers} worker processes × 1 thread (`--scheduler`) | "
+                 f"{cluster_start:.1f} | {cluster_wall:.1f} | {cluster_wall / len(tasks) * 1e3:.0f} |"]
     print("\n".join(rows))
     print(f"{len(tasks)} tasks; identical results: {same}")
     if not args.no_write:
@@ -72,13 +74,15 @@ def main(argv=None) -> int:
             f"The same sub-matrix: the paper scenarios matching `{args.filter}` ({len(names)}) × "
             f"{args.controllers.replace(',', ', ')} = {len(tasks)} tasks.",
             "",
-            "| where | start-up (s) | sweep wall (s) | per task (ms) |",
-            "|---|---|---|---|",
+            "| round | where | cluster start-up (s) | sweep wall (s) | per task (ms) |",
+            "|---|---|---|---|---|",
             *rows,
             "",
-            f"Identical results (every metric, exactly): {'yes' if same else 'NO'}. Start-up is the workers' "
-            "(spawned interpreters importing numpy and the package; the cluster's scheduler and nannies too); the "
-            "first task of each worker also loads the compiled plant. Beyond one machine, start "
+            f"Identical results (every metric, exactly): {'yes' if same else 'NO'}. The local sweep's wall includes "
+            "starting its worker processes (the executor spawns them at the first task: interpreters importing numpy "
+            "and the package); the cluster's start-up (scheduler, nannies, workers) is counted apart, before its "
+            "sweep. The first task of each worker also loads the compiled plant. The machine runs other work, so "
+            "the rounds differ by its load as much as by where the tasks ran. Beyond one machine, start "
             "`dask scheduler` and `dask worker tcp://HOST:8786` on each machine (same Python and package) and "
             "pass `--scheduler tcp://HOST:8786` to paper_benchmark.py or gain_search.py.",
             "",

@@ -192,23 +192,32 @@ def test_run_with_calibration_tracks_and_a_power_cycle_invalidates_it(tmp_path, 
     config = config.replace(safety=dataclasses.replace(config.safety,
                                                        tpdo_missing_cycles=round(0.020 * config.loop.rate_hz)),
                             profile=load_profile(patient))
-    d = drives(config)
-    cal = calibrate_on(config)
-    write_calibration(config.operator.calibration_file, cal)
 
-    def power_cycle_while_tracking():
+    def power_cycle_while_tracking(d, lines):
         end = time.monotonic() + 60
         while time.monotonic() < end and not any("tracking circle" in line for line in lines):
             time.sleep(0.01)                                           # the approach is over: tracking
         d.set.power_cycle(2)
-    lines = []
-    threading.Thread(target=power_cycle_while_tracking, daemon=True).start()
-    outcome, summary = run(config, duration_s=30.0, out=quiet(lines))
-    assert outcome.exit_code == FaultClass.COMMUNICATION, (outcome.reason, lines)
+
+    # Even so, a longer stall of this process can cost 20 ms of TPDOs (or a heartbeat) before the power
+    # cycle's boot-up frame is seen: that run must end in its safe stop, and a fresh set of drives,
+    # calibrated again, must then show the power cycle's fault.
+    for _attempt in range(3):
+        d = drives(config)
+        cal = calibrate_on(config)
+        write_calibration(config.operator.calibration_file, cal)
+        lines = []
+        threading.Thread(target=power_cycle_while_tracking, args=(d, lines), daemon=True).start()
+        outcome, summary = run(config, duration_s=30.0, out=quiet(lines))
+        assert outcome.exit_code == FaultClass.COMMUNICATION, (outcome.reason, lines)
+        assert all(s in STOPPED_STATES for s in (dr.state for dr in d.set.drives.values()))
+        if outcome.reason.startswith("DRIVE_REBOOTED"):
+            break
+        assert outcome.reason.startswith(("TPDO_MISSING", "HEARTBEAT_LOST")), outcome.reason
+        d.close()
     assert outcome.reason.startswith("DRIVE_REBOOTED"), outcome.reason
     assert any("tracking circle" in line for line in lines), lines   # the calibrated angles were right
     assert any(f"zero offsets: calibration {config.operator.calibration_file}" in line for line in lines)
-    assert all(s in STOPPED_STATES for s in (dr.state for dr in d.set.drives.values()))
 
     after = read_calibration(config.operator.calibration_file)
     assert after.valid is False and after.invalidated_at

@@ -7,7 +7,7 @@ Each run is the README's test command with the CI's environment
 the whole measurement, so on a 2-core machine the suite's daemons and their
 simulated drives share both cores with them. Prints one Markdown row per run
 (passed, failed, skipped, wall time, the load average at its end) and the
-failures' names. Exit 1 if any run failed.
+failures' names (--output keeps each run's whole output). Exit 1 if any run failed.
 """
 from __future__ import annotations
 
@@ -37,6 +37,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--burners", type=int, default=2)
+    parser.add_argument("--output", type=Path, help="keep each run's full pytest output in this folder (run-N.txt)")
     parser.add_argument("pytest_args", nargs="*", help="after --: passed to pytest")
     args = parser.parse_args(argv)
     burners = [multiprocessing.Process(target=burn, daemon=True) for _ in range(args.burners)]
@@ -55,6 +56,9 @@ def main(argv=None) -> int:
             done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *args.pytest_args],
                                   cwd=ROOT, env=env, capture_output=True, text=True)
             wall = time.monotonic() - started
+            if args.output:
+                args.output.mkdir(parents=True, exist_ok=True)
+                (args.output / f"run-{k + 1}.txt").write_text(done.stdout + done.stderr)
             failed = tally(done.stdout, "failed") + tally(done.stdout, "error")
             bad += done.returncode != 0
             print(f"| {k + 1} | {tally(done.stdout, 'passed')} | {failed} | {tally(done.stdout, 'skipped')} | "

@@ -1,7 +1,12 @@
 """Helpers shared by the tests that start real processes."""
+import shutil
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from fivebar_rt.config import CONFIG_DIR
 
@@ -37,3 +42,28 @@ def daemon_config_copy(directory: Path, *replacements: tuple[str, str]) -> Path:
     path = directory / "fivebar.yaml"
     path.write_text(text)
     return path
+
+
+def code_as_of(commit: str, directory: Path, what: str) -> Path:
+    """The package and config/ of `commit` extracted into `directory`/before (skip when this checkout
+    lacks the commit: `what` says which code it is, for the skip's reason)."""
+    repo = CONFIG_DIR.parent
+    git = shutil.which("git")
+    if git is None or subprocess.run([git, "-C", str(repo), "cat-file", "-e", f"{commit}^{{commit}}"],
+                                     capture_output=True).returncode != 0:
+        pytest.skip(f"commit {commit} ({what}) is not in this checkout")
+    before = directory / "before"
+    before.mkdir()
+    archive = subprocess.run([git, "-C", str(repo), "archive", commit, "fivebar_rt", "config"],
+                             capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(before)], input=archive.stdout, check=True)
+    return before
+
+
+def run_code_of(source: Path, code: str, *args: str, cwd: Path) -> list[str]:
+    """Run `code` in a fresh interpreter that imports fivebar_rt from `source`; its stdout's words."""
+    out = subprocess.run([sys.executable, "-c", code, *args], cwd=cwd,
+                         env={"PYTHONPATH": str(source), "PATH": "/usr/bin:/bin"},
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()

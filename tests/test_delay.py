@@ -6,7 +6,6 @@ on; off, it is the paper's law bit for bit.
 """
 import dataclasses
 import hashlib
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from support import daemon_config_copy
+from support import code_as_of, daemon_config_copy, run_code_of
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import JointReference, JointState
@@ -68,22 +67,11 @@ CASES = [("fig5-circle", "ctc", {}), ("fig5-circle", "smc", {}), ("fig5-circle",
 
 
 def digests(source: Path, config: Path, cwd: Path) -> list[str]:
-    code = f"CASES = {CASES!r}\n" + DIGEST
-    out = subprocess.run([sys.executable, "-c", code, str(config)], cwd=cwd, env={"PYTHONPATH": str(source), "PATH": "/usr/bin:/bin"},
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr
-    return out.stdout.split()
+    return run_code_of(source, f"CASES = {CASES!r}\n" + DIGEST, str(config), cwd=cwd)
 
 
 def test_off_gives_the_torques_of_the_code_before_the_predictor_bit_for_bit(tmp_path):
-    git = shutil.which("git")
-    if git is None or subprocess.run([git, "-C", str(REPO), "cat-file", "-e", f"{BEFORE}^{{commit}}"],
-                                     capture_output=True).returncode != 0:
-        pytest.skip(f"commit {BEFORE} (the code before the predictor) is not in this checkout")
-    before = tmp_path / "before"
-    before.mkdir()
-    archive = subprocess.run([git, "-C", str(REPO), "archive", BEFORE, "fivebar_rt", "config"], capture_output=True, check=True)
-    subprocess.run(["tar", "-x", "-C", str(before)], input=archive.stdout, check=True)
+    before = code_as_of(BEFORE, tmp_path, "the code before the predictor")
     old, new = digests(before, before / "config", tmp_path), digests(REPO, before / "config", tmp_path)
     assert len(old) == len(CASES) and old == new
     # ... and the predictor does change them: the comparison can fail

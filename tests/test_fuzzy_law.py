@@ -7,13 +7,12 @@ the model's M and the regressor computed here independently.
 import dataclasses
 import hashlib
 import math
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import code_as_of, run_code_of
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
@@ -58,24 +57,11 @@ CASES = [("fig5-circle-payload", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-
 
 
 def digests(source: Path, config: Path, cwd: Path) -> list[str]:
-    code = f"CASES = {CASES!r}\nNEW_OFF = {NEW_OFF!r}\n" + DIGEST
-    out = subprocess.run([sys.executable, "-c", code, str(config)], cwd=cwd,
-                         env={"PYTHONPATH": str(source), "PATH": "/usr/bin:/bin"},
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr
-    return out.stdout.split()
+    return run_code_of(source, f"CASES = {CASES!r}\nNEW_OFF = {NEW_OFF!r}\n" + DIGEST, str(config), cwd=cwd)
 
 
 def test_every_new_option_off_gives_the_torques_of_before_bit_for_bit(tmp_path):
-    git = shutil.which("git")
-    if git is None or subprocess.run([git, "-C", str(REPO), "cat-file", "-e", f"{BEFORE}^{{commit}}"],
-                                     capture_output=True).returncode != 0:
-        pytest.skip(f"commit {BEFORE} (the code before these options) is not in this checkout")
-    before = tmp_path / "before"
-    before.mkdir()
-    archive = subprocess.run([git, "-C", str(REPO), "archive", BEFORE, "fivebar_rt", "config"],
-                             capture_output=True, check=True)
-    subprocess.run(["tar", "-x", "-C", str(before)], input=archive.stdout, check=True)
+    before = code_as_of(BEFORE, tmp_path, "the code before these options")
     old, new = digests(before, before / "config", tmp_path), digests(REPO, before / "config", tmp_path)
     assert len(old) == len(CASES) and old == new
     # ... and each option, on, changes them: the comparison can fail

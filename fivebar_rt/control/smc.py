@@ -21,6 +21,7 @@ from math import tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
+from .adapt import BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
 from .predict import ahead
@@ -56,6 +57,11 @@ class SlidingGains:
     # Y₀ of the normalised payload gradient γ·sᵀY/(1 + |Y|²/Y₀²) (0 = the plain gradient γ·sᵀY)
     payload_norm_nm_per_kg: float = checked(0.0, _NORM, "a regressor scale (0 = off)")
     payload_on_path: bool = False     # true: the payload learns only on the path, as the friction estimate
+    # adaptive base parameters (control/adapt.py): every mass property, the payload's included
+    model_adaptation_per_s: float = checked(0.0, Range(0.0, 200.0, "1/s"), "a learning rate (0 = off)")
+    model_floor_nm: float = checked(0.1, _GAIN_NM, "a positive torque floor of the normalisation")
+    model_learn_error_rad: float = checked(0.03, Range(0.0, 1.0, "rad", low_open=True),
+                                           "a positive joint error below which the estimate learns")
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
@@ -81,6 +87,10 @@ class FSMCGains(SlidingGains):
 class _SlidingBase:
     band: float     # the boundary layer's half-width in s (rad/s): each law sets its own
 
+    def slope_nm_per_radps(self) -> float:
+        """The switching torque per unit of s near s = 0 (N·m per rad/s)."""
+        raise NotImplementedError
+
     def __init__(self, robot: FiveBar, gains: SlidingGains, dt: float):
         self.robot, self.gains, self.dt = robot, gains, dt
         self.mass_and_bias = robot.mass_and_bias_at
@@ -95,10 +105,14 @@ class _SlidingBase:
         norm = gains.payload_norm_nm_per_kg
         self.payload_inv_norm2 = 1.0 / (norm * norm) if norm else 0.0
         self.payload_on_path = gains.payload_on_path
-        self.adaptive = bool(self.gamma or self.gamma_f)
+        self.estimate = (BaseParameterEstimate(robot, gains.model_adaptation_per_s, gains.model_floor_nm,
+                                               gains.payload_max_kg, dt, self.slope_nm_per_radps())
+                         if gains.model_adaptation_per_s else None)
+        self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         self.predict = gains.delay_compensation
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
+        self.learn_band = gains.model_learn_error_rad
         self.reset()
 
     def reset(self) -> None:
@@ -112,6 +126,14 @@ class _SlidingBase:
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
         self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
+        if self.estimate is not None:
+            self.estimate.reset()
+
+    def _command(self, out: ControlOutput, switch2: float, switch5: float) -> ControlOutput:
+        out.switch2, out.switch5 = switch2, switch5
+        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
+        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
+        return out
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
@@ -130,7 +152,11 @@ class _SlidingBase:
         is a few µs and every call and attribute lookup in it shows."""
         lam, speed = self.lam, self.speed
         w2, w5 = state.w2, state.w5
-        m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
+        estimate = self.estimate
+        if estimate is None:
+            m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
+        else:
+            m11, m12, m22, h2, h5 = estimate.model(state.links, w2, w5)
         if self.predict:
             # The state and reference one period on, when this torque starts acting (docs/model.md).
             mw2, mw5 = w2, w5   # the disturbance observer works on the measured speeds
@@ -164,6 +190,10 @@ class _SlidingBase:
             # no clipped torque acting (the residual in s is then the limit's, not the model's).
             band = self.band
             adapt = not self.clipped and -band < s2 < band and -band < s5 < band
+            if estimate is not None and adapt:
+                eb = self.learn_band   # near the path only: the approach's residuals are not the model's
+                if -eb < e2 < eb and -eb < e5 < eb:
+                    estimate.learn(ref.w2, ref.w5, ref.a2, ref.a5, s2, s5)
             if self.gamma:
                 # Payload torque m·Y, Y = Jᵀp̈_d on the reference (desired compensation, tabulated
                 # with it); the estimate m takes one Slotine–Li gradient step.
@@ -221,43 +251,45 @@ class SlidingMode(_SlidingBase):
     name = "smc"
 
     def __init__(self, robot: FiveBar, gains: SMCGains, dt: float):
-        super().__init__(robot, gains, dt)
         self.band = gains.phi_radps
         self.k, self.phi = gains.k_nm, gains.phi_radps
+        super().__init__(robot, gains, dt)
+
+    def slope_nm_per_radps(self) -> float:
+        return self.k / self.phi
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
-        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
-        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
-        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
-        return out
+        switch2, switch5 = -k * tanh(out.s2 / phi), -k * tanh(out.s5 / phi)
+        return self._command(out, switch2, switch5)
 
 
 class FuzzySlidingMode(_SlidingBase):
     name = "fsmc"
 
     def __init__(self, robot: FiveBar, gains: FSMCGains, dt: float, fuzzy=None):
-        super().__init__(robot, gains, dt)
         self.band = gains.s_range_radps
         self.kf, self.s_range, self.sdot_range = gains.kf_nm, gains.s_range_radps, gains.sdot_range_radps2
         self.fuzzy = (fuzzy or paper_fuzzy()).surface()
+        super().__init__(robot, gains, dt)
         # ṡ/Ṡ with Ṡ = c·k_f/M_ii: ṡ·M_ii/(c·k_f); above SDOT_KNEE_S, Ṡ grows with dt² (docs/fuzzy.md)
         scale = gains.sdot_rate_scale * max(1.0, dt / SDOT_KNEE_S) ** 2
         self.sdot_per_inertia = 1.0 / (scale * gains.kf_nm) if scale else 0.0
         self._fuzzy = self.fuzzy.infer   # a bound method: calling the instance goes through its __call__ slot, slower
+
+    def slope_nm_per_radps(self) -> float:
+        x = 0.05
+        return self.kf * (self.fuzzy.infer(-x, 0.0) - self.fuzzy.infer(x, 0.0)) / (2.0 * x * self.s_range)
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
         per = self.sdot_per_inertia
         if per:
-            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
-            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
+            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
+            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
         else:
-            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
-            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
-        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
-        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
-        return out
+            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
+            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        return self._command(out, switch2, switch5)

@@ -1,0 +1,120 @@
+"""Adaptive base parameters: the sliding laws' model M̂(q; β̂), ĥ(q, q̇; β̂) learned on line.
+
+The five-bar's dynamics are linear in five base parameters β (model/regressor.py): τ = Y(q, q̇, q̈)·β,
+and every mass property (link masses and inertias, a tool payload at P) enters only through them.
+So one estimate β̂ covers all of it where the payload estimate covers one mass at P. Per cycle:
+
+    M̂ = Σ βⱼ·Jⱼᵀ Jⱼ,   ĥ = Σ βⱼ·Jⱼᵀ cⱼ   (xⱼ = θ₂, θ₅, θ₃, θ₄, P;  Jⱼ = ∂xⱼ/∂q,  cⱼ = ẍⱼ at q̈ = 0)
+
+and, after the law has its v = q̈_d − λė and s, one normalised Slotine–Li gradient step on the columns
+Yⱼ = Jⱼᵀ(Jⱼ v + cⱼ) of Y(q, q̇, v). Each parameter steps in its own scale σⱼ (half the width of its
+bounds), so the payload mass and the link inertias, 2 kg and 0.01 kg·m², learn in the same time.
+The bounds are what masses and inertias from `MASS_RANGE` of the model's, with a payload from 0 to
+payload_max_kg, can give: M̂ stays a physical robot's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+
+from ..model import FiveBar
+from ..model.regressor import base_parameters
+
+#: each link mass and inertia of the true robot is assumed within this factor of the model's
+MASS_RANGE = (0.5, 2.0)
+_MASS_FIELDS = ("m3_kg", "m4_kg", "jo2_kgm2", "jo5_kgm2", "j3_kgm2", "j4_kgm2")
+
+
+def base_parameter_bounds(robot: FiveBar, payload_max_kg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of β₁..β₅ over every robot with its masses and inertias in MASS_RANGE × the model's
+    and a payload in [0, payload_max_kg] (β is linear in each, so the corners bound it)."""
+    p = robot.params
+    low, high = MASS_RANGE
+    rows = []
+    for factors in itertools.product((low, high), repeat=len(_MASS_FIELDS)):
+        for payload in (0.0, payload_max_kg):
+            changes = {f: getattr(p, f) * k for f, k in zip(_MASS_FIELDS, factors)}
+            rows.append(base_parameters(dataclasses.replace(p, payload_kg=payload, **changes))[:5])
+    corners = np.array(rows)
+    return corners.min(axis=0), corners.max(axis=0)
+
+
+class BaseParameterEstimate:
+    """β̂ and the model it gives; `model` then `learn` once per cycle, in that order."""
+
+    def __init__(self, robot: FiveBar, rate_per_s: float, floor_nm: float, payload_max_kg: float, dt: float,
+                 slope_nm_per_radps: float):
+        p = robot.params
+        _, self.l2, self.l3, self.l4, self.l5 = robot.geometry
+        self.nominal = tuple(float(b) for b in base_parameters(p)[:5])
+        low, high = base_parameter_bounds(robot, payload_max_kg)
+        self.low, self.high = tuple(low.tolist()), tuple(high.tolist())
+        self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
+        # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
+        self.step = rate_per_s * dt * slope_nm_per_radps
+        self.floor2 = floor_nm * floor_nm
+        (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0
+        if self.gx or self.gy:
+            self.gamma2, self.gamma5 = (float(b) for b in base_parameters(p)[5:7])
+        self.reset()
+
+    def reset(self) -> None:
+        self.beta = list(self.nominal)
+        self.pose = (0.0,) * 17
+
+    def model(self, ls, w2: float, w5: float) -> tuple[float, float, float, float, float]:
+        """(m11, m12, m22, h2, h5) of the estimated robot at this link state and speed."""
+        l2, l3, l4, l5 = self.l2, self.l3, self.l4, self.l5
+        c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
+        b1, b2, b3, b4, b5 = self.beta
+        # ẍ at q̈ = 0: θ̈₃, θ̈₄ from the loop closure's second derivative, P̈ from P = A + l3·e3 (and −g)
+        w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
+        u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
+        rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
+        ry = u2 * s2 + u3 * s3 - u5 * s5 - u4 * s4
+        a3, a4 = (rx * c4 + ry * s4) / (l3 * det), (rx * c3 + ry * s3) / (l4 * det)
+        pax = -u2 * c2 - l3 * (s3 * a3 + c3 * w3 * w3) - self.gx
+        pay = -u2 * s2 + l3 * (c3 * a3 - s3 * w3 * w3) - self.gy
+        j11, j12 = -l2 * s2 - l3 * s3 * d32, -l3 * s3 * d35
+        j21, j22 = l2 * c2 + l3 * c3 * d32, l3 * c3 * d35
+        self.pose = (c2, s2, c3, s3, c4, s4, c5, s5, det, d32, d35, d42, d45, j11, j12, j21, j22)
+        m11 = b1 + b3 * d32 * d32 + b4 * d42 * d42 + b5 * (j11 * j11 + j21 * j21)
+        m12 = b3 * d32 * d35 + b4 * d42 * d45 + b5 * (j11 * j12 + j21 * j22)
+        m22 = b2 + b3 * d35 * d35 + b4 * d45 * d45 + b5 * (j12 * j12 + j22 * j22)
+        h2 = b3 * d32 * a3 + b4 * d42 * a4 + b5 * (j11 * pax + j21 * pay)
+        h5 = b3 * d35 * a3 + b4 * d45 * a4 + b5 * (j12 * pax + j22 * pay)
+        if self.gamma2 or self.gamma5:
+            gx, gy = self.gx, self.gy
+            h2 -= self.gamma2 * (gy * c2 - gx * s2)
+            h5 -= self.gamma5 * (gy * c5 - gx * s5)
+        return m11, m12, m22, h2, h5
+
+    def learn(self, w2: float, w5: float, a2: float, a5: float, s2: float, s5: float) -> None:
+        """One normalised gradient step: βⱼ ← βⱼ − rate·dt·slope·σⱼ²·Yⱼᵀs / (Y₀² + Σ σₖ²|Yₖ|²), clipped
+        to the bounds. With slope·s the torque the model misses, the step removes the fraction rate·dt of
+        it along Y (NLMS, stable for rate·dt < 2); Y₀ keeps a path that excites nothing from stepping far.
+
+        Y is taken at the pose `model` last saw with the reference's speeds and accelerations (w, a):
+        desired compensation (Sadegh–Horowitz). Y(q, q̇, q̈_d − λė) would hold −λė, which correlates with
+        s = ė + λe itself and drove the payload mass to its bound at 10 ms."""
+        l2, l3, l4, l5 = self.l2, self.l3, self.l4, self.l5
+        c2, s2_, c3, s3, c4, s4, c5, s5_, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
+        w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
+        u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
+        rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
+        ry = u2 * s2_ + u3 * s3 - u5 * s5_ - u4 * s4
+        acc3 = d32 * a2 + d35 * a5 + (rx * c4 + ry * s4) / (l3 * det)
+        acc4 = d42 * a2 + d45 * a5 + (rx * c3 + ry * s3) / (l4 * det)
+        px = -l2 * s2_ * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
+        py = l2 * c2 * a2 - u2 * s2_ + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
+        y52, y55 = j11 * px + j21 * py, j12 * px + j22 * py
+        grad = (a2 * s2, a5 * s5, acc3 * (d32 * s2 + d35 * s5), acc4 * (d42 * s2 + d45 * s5), y52 * s2 + y55 * s5)
+        q1, q2, q3, q4, q5 = self.scale2
+        step = self.step / (self.floor2 + q1 * a2 * a2 + q2 * a5 * a5 + q3 * acc3 * acc3 * (d32 * d32 + d35 * d35)
+                            + q4 * acc4 * acc4 * (d42 * d42 + d45 * d45) + q5 * (y52 * y52 + y55 * y55))
+        beta, low, high = self.beta, self.low, self.high
+        for j, (q, g) in enumerate(zip(self.scale2, grad)):
+            b = beta[j] - step * q * g
+            beta[j] = low[j] if b < low[j] else (high[j] if b > high[j] else b)

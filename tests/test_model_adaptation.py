@@ -1,0 +1,119 @@
+"""Issue 12 §3: the adaptive base parameters of the sliding laws (control/adapt.py).
+
+The estimate's model is checked against the Kane-derived `mass_and_bias`, its gradient step against
+the Lagrangian regressor `model.regressor.regressor` (numpy, derived separately), its bounds against
+the plants of the extended matrix, and the closed loop against the same law without it.
+"""
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from fivebar_rt.config import CONFIG_DIR, ConfigError
+from fivebar_rt.control.adapt import MASS_RANGE, BaseParameterEstimate, base_parameter_bounds
+from fivebar_rt.control.build import build_controller, load_controllers, with_overrides
+from fivebar_rt.model import FiveBar, load_robot_config
+from fivebar_rt.model.regressor import base_parameters, regressor
+from fivebar_rt.replay import tracking_metrics
+from fivebar_rt.scenario import load_scenario
+from fivebar_rt.simulate import simulate
+
+ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
+ROBOT = FiveBar(ROBOT_CONFIG.robot)
+SHIPPED = load_controllers(CONFIG_DIR / "controllers.yaml")
+GRAVITY_ROBOT = ROBOT.replaced(payload_kg=0.7, gravity_mps2=(1.0, -9.81), m2_kg=0.3, lg2_m=0.1, m5_kg=0.2, lg5_m=0.12)
+
+
+def _pose(robot, x=0.14, y=0.37):
+    th2, th5 = robot.inverse_kinematics(x, y)
+    return th2, th5, robot.link_state(th2, th5)
+
+
+@pytest.mark.parametrize("robot", [ROBOT, GRAVITY_ROBOT], ids=["horizontal", "gravity-and-payload"])
+@pytest.mark.parametrize("x, y, w2, w5", [(0.14, 0.37, 1.3, -2.1), (0.19, 0.34, -3.0, 0.4), (0.12, 0.39, 0.0, 0.0)])
+def test_the_nominal_estimate_is_the_models_mass_matrix_and_bias(robot, x, y, w2, w5):
+    th2, th5, ls = _pose(robot, x, y)
+    estimate = BaseParameterEstimate(robot, 10.0, 0.1, 2.0, 0.001, 2.0)
+    mine = np.array(estimate.model(ls, w2, w5))
+    kane = np.array(robot.mass_and_bias(th2, th5, w2, w5))
+    assert np.allclose(mine, kane, rtol=1e-12, atol=1e-12)
+    # and a different β gives another robot: the comparison can fail
+    estimate.beta[4] += 0.5
+    assert abs(estimate.model(ls, w2, w5)[0] - kane[0]) > 0.01
+
+
+@pytest.mark.parametrize("robot", [ROBOT, GRAVITY_ROBOT], ids=["horizontal", "gravity-and-payload"])
+def test_one_step_is_the_normalised_gradient_on_the_regressor_at_the_reference_motion(robot):
+    th2, th5, ls = _pose(robot)
+    rate, floor, slope, dt = 7.0, 0.2, 1.6, 0.004
+    estimate = BaseParameterEstimate(robot, rate, floor, 2.0, dt, slope)
+    estimate.model(ls, 5.0, -4.0)       # the measured speeds do not enter the step
+    w2, w5, a2, a5, s = 1.3, -2.1, 20.0, -35.0, np.array([2e-4, -3e-4])
+    before = np.array(estimate.beta)
+    estimate.learn(w2, w5, a2, a5, *s)
+    Y = regressor(robot.geometry, robot.assembly, [th2], [th5], [w2], [w5], [a2], [a5], robot.params.gravity_mps2)[0][:, :5]
+    q = np.array(estimate.scale2)
+    want = -rate * dt * slope * q * (Y.T @ s) / (floor ** 2 + (q * (Y ** 2).sum(axis=0)).sum())
+    assert np.allclose(np.array(estimate.beta) - before, want, rtol=1e-9, atol=1e-15)
+    assert np.all(np.abs(want) > 0)
+
+
+def test_the_bounds_hold_every_plant_of_the_extended_ranges_and_clip_the_estimate():
+    low, high = base_parameter_bounds(ROBOT, 2.5)
+    p = ROBOT.params
+    # the extended matrix's plants: masses and inertias ×0.8–1.4, payload 0–2 kg
+    for mass, inertia, payload in itertools.product((0.8, 1.4), (0.8, 1.4), (0.0, 2.0)):
+        beta = base_parameters(p.scaled(mass, inertia, payload))[:5]
+        assert np.all(low < beta) and np.all(beta < high), (mass, inertia, payload)
+    # a robot with twice the model's masses and inertias and the largest payload is the upper corner of β₅
+    heavy = dataclasses.replace(p, payload_kg=2.5, **{f: getattr(p, f) * MASS_RANGE[1] for f in ("m3_kg", "m4_kg")})
+    assert base_parameters(heavy)[4] == pytest.approx(high[4])
+    estimate = BaseParameterEstimate(ROBOT, 200.0, 1e-3, 2.5, 0.01, 2.0)
+    estimate.model(_pose(ROBOT)[2], 0.0, 0.0)
+    for _ in range(50):
+        estimate.learn(1.0, -1.0, 40.0, -40.0, -5.0, 5.0)
+    assert all(lo <= b <= hi for b, lo, hi in zip(estimate.beta, low, high))
+    assert any(b in (lo, hi) for b, lo, hi in zip(estimate.beta, low, high))
+
+
+def test_the_rate_and_floor_are_config_keys_with_ranges():
+    with pytest.raises(ConfigError, match="model_adaptation_per_s"):
+        with_overrides(SHIPPED, "fsmc", {"model_adaptation_per_s": "-1"})
+    with pytest.raises(ConfigError, match="model_floor_nm"):
+        with_overrides(SHIPPED, "smc", {"model_floor_nm": "0"})
+
+
+def _run(law: str, scenario: str, **gains):
+    c = with_overrides(SHIPPED, law, {k: str(v) for k, v in gains.items()})
+    run = simulate(ROBOT_CONFIG, c, load_scenario(scenario), law, compiled=False)
+    return tracking_metrics(run.data)
+
+
+HEAVY = "path=circle,start=fig4,dt=8ms,speed=1.5,payload=1.8kg,mass=1.3x,inertia=1.2x,coulomb=0.05Nm"
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_the_estimate_takes_the_unknown_masses_out_of_the_error_at_8_ms(law):
+    """A 1.8 kg tool on a plant with heavier links at 8 ms, the payload estimate off in both runs: the
+    learned model cuts the error over the second half at least in half."""
+    off = _run(law, HEAVY, delay_compensation="true", payload_adaptation=0, model_adaptation_per_s=0)
+    on = _run(law, HEAVY, delay_compensation="true", payload_adaptation=0, model_adaptation_per_s=10)
+    assert on.converged_rms_mm < 0.5 * off.converged_rms_mm
+    assert on.converged_max_mm < 1.0
+
+
+def test_the_estimate_learns_the_payload_mass(monkeypatch):
+    """The same run: β₅ (the mass at P, the tool's included) ends within 25 % of the plant's."""
+    from fivebar_rt import simulate as simulate_module
+    laws = []
+
+    def keep(*args, **kwargs):
+        laws.append(build_controller(*args, **kwargs))
+        return laws[-1]
+    monkeypatch.setattr(simulate_module, "build_controller", keep)
+    gains = {"delay_compensation": "true", "payload_adaptation": "0", "model_adaptation_per_s": "10"}
+    simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", gains), load_scenario(HEAVY), "fsmc", compiled=False)
+    nominal, truth = base_parameters(ROBOT.params)[4], base_parameters(ROBOT.params.scaled(1.3, 1.2, 1.8))[4]
+    assert truth > 4 * nominal
+    assert laws[0].estimate.beta[4] == pytest.approx(truth, rel=0.25)

@@ -16,13 +16,13 @@ from scipy.integrate import solve_ivp
 from support import code_as_of, daemon_config_copy, run_code_of
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
-from fivebar_rt.control.base import JointReference, JointState
-from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers
-from fivebar_rt.control.predict import ahead
+from fivebar_rt.control.base import ControlOutput, JointReference, JointState
+from fivebar_rt.control.build import CONTROLLER_NAMES, build_controller, load_controllers
+from fivebar_rt.control.predict import HoldAcceleration, ahead
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.replay import tracking_metrics
-from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.scenario import load_scenario, named_scenario, with_changes
 from fivebar_rt.simulate import simulate
 from fivebar_rt.trajectory import Path as TaskPath
 from fivebar_rt.trajectory import joint_trajectory
@@ -48,7 +48,7 @@ import numpy as np
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import load_controllers
 from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.scenario import load_scenario, named_scenario, with_changes
 from fivebar_rt.simulate import simulate
 base = load_controllers(sys.argv[1] + "/controllers.yaml")   # both trees: the gains of the old one
 off = {"delay_compensation": False} if hasattr(base.ctc, "delay_compensation") else {}
@@ -128,6 +128,58 @@ def test_at_10_ms_the_predictor_removes_the_limit_cycle(law):
     assert off.converged_rms_mm > 2.0, off
     assert on.converged_rms_mm < 1.0, on
     assert on.chattering_nm_per_s < 2.0 * at_1ms.chattering_nm_per_s     # no limit cycle (issue 12's criterion)
+
+
+def test_hold_feedforward_is_the_mean_reference_acceleration_over_the_period_the_torque_acts():
+    """The torque from sample k acts from k+1 to k+2: its feedforward is the reference's mean acceleration
+    there, which the trajectory itself gives as (w_d(k+2) − w_d(k+1))/dt."""
+    robot = FiveBar(ROBOT.robot)
+    dt = 0.01
+    path = with_changes(named_scenario("fig4-lemniscate-2x"), dt_s=dt).path
+    trajectory = joint_trajectory(robot, TaskPath(path), dt)
+    hold = HoldAcceleration()
+    worst_hold = worst_instant = 0.0
+    for k in range(100, 160):
+        ref = [trajectory.reference((k + i) * dt, JointReference()) for i in (0, 1, 2)]
+        got = hold.at(ref[0].a2, ref[0].a5)
+        if k == 100:
+            continue
+        want = [(ref[2].w2 - ref[1].w2) / dt, (ref[2].w5 - ref[1].w5) / dt]
+        worst_hold = max(worst_hold, abs(got[0] - want[0]), abs(got[1] - want[1]))
+        worst_instant = max(worst_instant, abs(ref[0].a2 - want[0]), abs(ref[0].a5 - want[1]))
+    assert worst_hold < 0.15 * worst_instant, (worst_hold, worst_instant)   # 0.31 vs 2.6 rad/s²
+
+
+@pytest.mark.parametrize("law", CONTROLLER_NAMES)
+def test_hold_feedforward_off_feeds_the_instants_acceleration_and_on_the_holds(law):
+    """The law's T̂ with the option on is the same law fed a + 1.5·Δa: run both on the same two samples."""
+    robot = FiveBar(ROBOT.robot)
+    th2, th5 = robot.inverse_kinematics(0.16, 0.37)
+    state = JointState(th2 + 0.002, th5 - 0.001, 0.3, -0.2, robot.link_state(th2 + 0.002, th5 - 0.001))
+    refs = [JointReference(th2, th5, 0.2, 0.1, 1.0, -2.0), JointReference(th2, th5, 0.2, 0.1, 4.0, -1.0)]
+    on = build_controller(law, robot, predictor(SHIPPED, False, **{law: {"hold_feedforward": True}}), 0.005)
+    off = build_controller(law, robot, predictor(SHIPPED, False), 0.005)
+    out_on = [on.update(state, r, ControlOutput()).tau_hat2 for r in refs]
+    fed = [refs[0], JointReference(th2, th5, 0.2, 0.1, 4.0 + 1.5 * 3.0, -1.0 + 1.5 * 1.0)]
+    out_off = [off.update(state, r, ControlOutput()).tau_hat2 for r in fed]
+    assert out_on[0] == pytest.approx(out_off[0], abs=1e-12)     # no last sample yet: the instant's
+    assert out_on[1] == pytest.approx(out_off[1], rel=1e-9)
+    plain = build_controller(law, robot, predictor(SHIPPED, False), 0.005)
+    assert abs([plain.update(state, r, ControlOutput()).tau_hat2 for r in refs][1] - out_on[1]) > 1e-3
+
+
+def test_hold_feedforward_halves_the_corner_error_at_10_ms():
+    """A 5 mm corner at 2.1× and 10 ms (a case of the extended matrix): the instant's acceleration is
+    the wrong one for most of the hold."""
+    scenario = load_scenario("path=rectangle,x=151mm,y=391mm,size=29mm,aspect=0.85,angle=30deg,corner=5mm,"
+                             "turn=cw,start=fig6,dir=195deg,dt=10ms,speed=2.1x,mass=1.4x,inertia=0.85x,"
+                             "coulomb=0.15Nm,viscous=0.004Nms")
+    base = {"payload_adaptation": 0.0, "model_adaptation_per_s": 10.0}
+    off = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, fsmc={**base, "hold_feedforward": False}),
+                                    scenario, "fsmc").data)
+    on = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, fsmc={**base, "hold_feedforward": True}),
+                                   scenario, "fsmc").data)
+    assert on.converged_rms_mm < 0.6 * off.converged_rms_mm, (on, off)
 
 
 # --- §6: a rate the gains cannot hold is refused ----------------------------------------------

@@ -100,21 +100,27 @@ class BaseParameterEstimate:
         desired compensation (Sadegh–Horowitz). Y(q, q̇, q̈_d − λė) would hold −λė, which correlates with
         s = ė + λe itself and drove the payload mass to its bound at 10 ms."""
         l2, l3, l4, l5 = self.l2, self.l3, self.l4, self.l5
-        c2, s2_, c3, s3, c4, s4, c5, s5_, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
+        c2, sin2, c3, s3, c4, s4, c5, sin5, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
         w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
         u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
         rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
-        ry = u2 * s2_ + u3 * s3 - u5 * s5_ - u4 * s4
+        ry = u2 * sin2 + u3 * s3 - u5 * sin5 - u4 * s4
         acc3 = d32 * a2 + d35 * a5 + (rx * c4 + ry * s4) / (l3 * det)
         acc4 = d42 * a2 + d45 * a5 + (rx * c3 + ry * s3) / (l4 * det)
-        px = -l2 * s2_ * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
-        py = l2 * c2 * a2 - u2 * s2_ + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
+        px = -l2 * sin2 * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
+        py = l2 * c2 * a2 - u2 * sin2 + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
         y52, y55 = j11 * px + j21 * py, j12 * px + j22 * py
-        grad = (a2 * s2, a5 * s5, acc3 * (d32 * s2 + d35 * s5), acc4 * (d42 * s2 + d45 * s5), y52 * s2 + y55 * s5)
         q1, q2, q3, q4, q5 = self.scale2
         step = self.step / (self.floor2 + q1 * a2 * a2 + q2 * a5 * a5 + q3 * acc3 * acc3 * (d32 * d32 + d35 * d35)
                             + q4 * acc4 * acc4 * (d42 * d42 + d45 * d45) + q5 * (y52 * y52 + y55 * y55))
-        beta, low, high = self.beta, self.low, self.high
-        for j, (q, g) in enumerate(zip(self.scale2, grad)):
-            b = beta[j] - step * q * g
-            beta[j] = low[j] if b < low[j] else (high[j] if b > high[j] else b)
+        b1, b2, b3, b4, b5 = self.beta
+        # written out, as the step's budget is a few µs: a loop over zip() costs a microsecond here
+        b1 -= step * q1 * a2 * s2
+        b2 -= step * q2 * a5 * s5
+        b3 -= step * q3 * acc3 * (d32 * s2 + d35 * s5)
+        b4 -= step * q4 * acc4 * (d42 * s2 + d45 * s5)
+        b5 -= step * q5 * (y52 * s2 + y55 * s5)
+        lo1, lo2, lo3, lo4, lo5 = self.low
+        hi1, hi2, hi3, hi4, hi5 = self.high
+        self.beta = [min(max(b1, lo1), hi1), min(max(b2, lo2), hi2), min(max(b3, lo3), hi3),
+                     min(max(b4, lo4), hi4), min(max(b5, lo5), hi5)]

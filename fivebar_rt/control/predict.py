@@ -23,3 +23,27 @@ def ahead(dt, state, ref, flight2, flight5, m11, m12, m22, h2, h5):
     w2, w5, rw2, rw5, ra2, ra5 = state.w2, state.w5, ref.w2, ref.w5, ref.a2, ref.a5
     return (state.th2 + dt * (w2 + half * a2), state.th5 + dt * (w5 + half * a5), w2 + dt * a2, w5 + dt * a5,
             ref.th2 + dt * (rw2 + half * ra2), ref.th5 + dt * (rw5 + half * ra5), rw2 + dt * ra2, rw5 + dt * ra5)
+
+
+# The torque computed from the sample of SYNC k acts from SYNC k+1 to k+2: the reference acceleration
+# it should carry is that interval's mean, the one at k + 1.5 (to first order in the jerk).
+HOLD_MIDPOINT = 1.5
+
+
+class HoldAcceleration:
+    """The reference acceleration fed forward with the laws' `hold_feedforward`: a + 1.5·Δa, Δa the
+    change since the last sample (the jerk times dt). At 10 ms on a 5 mm corner at 2× the instant's
+    acceleration is the wrong one for most of the hold: 1.33 mm RMS instead of 0.53 (docs/control-rates.md)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.last2 = self.last5 = None
+
+    def at(self, a2: float, a5: float) -> tuple[float, float]:
+        last2, last5 = self.last2, self.last5
+        self.last2, self.last5 = a2, a5
+        if last2 is None or last5 is None:
+            return a2, a5
+        return a2 + HOLD_MIDPOINT * (a2 - last2), a5 + HOLD_MIDPOINT * (a5 - last5)

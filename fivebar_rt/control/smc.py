@@ -24,7 +24,7 @@ from ..model import FiveBar
 from .adapt import BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
-from .predict import ahead
+from .predict import HoldAcceleration, ahead
 
 FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this speed
 # Periods above this scale the normalised Ṡ by (dt/knee)²: with c = 2 the rate input limit-cycled at 10 ms
@@ -65,6 +65,7 @@ class SlidingGains:
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
+    hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
@@ -110,6 +111,7 @@ class _SlidingBase:
                          if gains.model_adaptation_per_s else None)
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         self.predict = gains.delay_compensation
+        self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.learn_band = gains.model_learn_error_rad
@@ -128,6 +130,8 @@ class _SlidingBase:
         self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
         if self.estimate is not None:
             self.estimate.reset()
+        if self.hold is not None:
+            self.hold.reset()
 
     def _command(self, out: ControlOutput, switch2: float, switch5: float) -> ControlOutput:
         out.switch2, out.switch5 = switch2, switch5
@@ -183,7 +187,10 @@ class _SlidingBase:
             self.sdot2 += alpha * ((s2 - prev2) / dt - self.sdot2)
             self.sdot5 += alpha * ((s5 - self.prev_s5) / dt - self.sdot5)
         self.prev_s2, self.prev_s5 = s2, s5
-        v2, v5 = ref.a2 - lam2 * ed2, ref.a5 - lam5 * ed5
+        a2, a5 = ref.a2, ref.a5
+        if self.hold is not None:
+            a2, a5 = self.hold.at(a2, a5)
+        v2, v5 = a2 - lam2 * ed2, a5 - lam5 * ed5
         p2 = p5 = 0.0
         if self.adaptive:
             # Adapt only inside the boundary layer (outside it the law is still reaching) and with

@@ -34,11 +34,15 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   sdot_filter_hz: 3.0    # low-pass on the difference of s (10–25 Hz limit-cycles at 10 ms)
   # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of docs/model.md exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
-  payload_adaptation: 150.0      # adaptive tool-payload mass (Slotine–Li), normalised gradient:
-  payload_norm_nm_per_kg: 1.0    # step γ·dt·sᵀY/(1 + |Y|²/Y₀²): 2 kg learned at base speed too (docs/model.md)
-  payload_on_path: true          # learns only on the path: the approach's residuals are not the payload
-  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin (docs/model.md)
+  payload_adaptation: 0.0        # off: the base-parameter estimate below learns the payload with the rest
+  payload_norm_nm_per_kg: 1.0    # (the payload estimate's, when on: docs/model.md)
+  payload_on_path: true
+  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin; bounds the mass at P below
+  model_adaptation_per_s: 10.0   # adaptive base parameters (control/adapt.py): every mass property; 20 went unstable at 10 ms
+  model_floor_nm: 0.3            # torque floor of the normalised step (0.1: the 2 kg tool overshot to the bound)
+  model_learn_error_rad: 0.03    # learns within this joint error (0.1 and 0.01: worse, docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
-  delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
-  stable_rate_hz: [200.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
+  hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
+  stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

@@ -158,13 +158,13 @@ def test_hold_feedforward_off_feeds_the_instants_acceleration_and_on_the_holds(l
     state = JointState(th2 + 0.002, th5 - 0.001, 0.3, -0.2, robot.link_state(th2 + 0.002, th5 - 0.001))
     refs = [JointReference(th2, th5, 0.2, 0.1, 1.0, -2.0), JointReference(th2, th5, 0.2, 0.1, 4.0, -1.0)]
     on = build_controller(law, robot, predictor(SHIPPED, False, **{law: {"hold_feedforward": True}}), 0.005)
-    off = build_controller(law, robot, predictor(SHIPPED, False), 0.005)
+    off = build_controller(law, robot, predictor(SHIPPED, False, **{law: {"hold_feedforward": False}}), 0.005)
     out_on = [on.update(state, r, ControlOutput()).tau_hat2 for r in refs]
     fed = [refs[0], JointReference(th2, th5, 0.2, 0.1, 4.0 + 1.5 * 3.0, -1.0 + 1.5 * 1.0)]
     out_off = [off.update(state, r, ControlOutput()).tau_hat2 for r in fed]
     assert out_on[0] == pytest.approx(out_off[0], abs=1e-12)     # no last sample yet: the instant's
     assert out_on[1] == pytest.approx(out_off[1], rel=1e-9)
-    plain = build_controller(law, robot, predictor(SHIPPED, False), 0.005)
+    plain = build_controller(law, robot, predictor(SHIPPED, False, **{law: {"hold_feedforward": False}}), 0.005)
     assert abs([plain.update(state, r, ControlOutput()).tau_hat2 for r in refs][1] - out_on[1]) > 1e-3
 
 
@@ -241,16 +241,15 @@ def test_run_sim_at_a_low_rate_tracks_or_is_refused_at_start_up(tmp_path, rate):
 
 
 def test_the_predictor_lets_the_daemon_track_at_100_hz(tmp_path):
-    """At 100 Hz the shipped watchdog count is too long and the paper's FSMC (predictor off, shipped) is
-    refused by its range; with the watchdog at 2 cycles and the predictor on (range measured
-    [100, 4000] Hz, docs/control-rates.md) the daemon tracks, where the paper's law, let through,
-    stops on FOLLOWING_ERROR (9.3 mm) as tracking begins."""
+    """At 100 Hz the shipped watchdog count is too long; with it at 2 cycles the shipped FSMC (predictor on,
+    range measured [100, 4000] Hz, docs/control-rates.md) tracks. The same law with the predictor off
+    and the range it was measured to hold then ([200, 4000]) is refused at start-up by that range."""
     fixes = (("overrun_streak: 5", "overrun_streak: 10000"), ("tpdo_missing_cycles: 3 ", "tpdo_missing_cycles: 2 "))
     cmd = [*CLI, "run", "--sim", "--rate", "100", "--duration", "3", "--socket", str(tmp_path / "s.sock"), "--config"]
     shipped = subprocess.run([*cmd, str(daemon_config_copy(tmp_path, *fixes))], capture_output=True, text=True,
                              timeout=300)
-    assert shipped.returncode == 2 and "loop.rate_hz" in shipped.stderr and "200..4000 Hz" in shipped.stderr, shipped
-    on = subprocess.run([*cmd, str(narrowed(tmp_path, "[100.0, 4000.0]", *fixes, predict=True))], capture_output=True,
-                        text=True, timeout=300)
-    assert on.returncode == 0, on
-    assert float(on.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0
+    assert shipped.returncode == 0, shipped
+    assert float(shipped.stdout.split("tracking error: RMS ")[1].split(" mm")[0]) <= 1.0
+    off = subprocess.run([*cmd, str(narrowed(tmp_path, "[200.0, 4000.0]", *fixes, predict=False))],
+                         capture_output=True, text=True, timeout=300)
+    assert off.returncode == 2 and "loop.rate_hz" in off.stderr and "200..4000 Hz" in off.stderr, off

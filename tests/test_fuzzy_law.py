@@ -81,7 +81,12 @@ def _state_and_ref():
     return state, JointReference(th2, th5, 0.2, 0.1, 1.0, -2.0, payload2=-0.4, payload5=0.7)
 
 
+# the options of later issues off: these tests read the step at the measured state with the model's M
+LATER_OFF = {"delay_compensation": False, "model_adaptation_per_s": 0, "hold_feedforward": False}
+
+
 def _law(name="fsmc", dt=0.001, **gains):
+    gains = {**LATER_OFF, **gains}
     return build_controller(name, ROBOT, with_overrides(SHIPPED, name, {k: str(v) for k, v in gains.items()}), dt)
 
 
@@ -108,8 +113,11 @@ def test_normalised_sdot_is_divided_by_the_reaching_rate_of_each_axis(dt, knee):
     assert abs(g.kf_nm * fuzzy.infer(out.s2 / g.s_range_radps, other) - out.switch2) > 2 * 2e-3 * g.kf_nm
 
 
+PAYLOAD_GAMMA = 150.0   # the payload estimate's gain as shipped before the base-parameter estimate replaced it
+
+
 def _one_payload_step(**gains):
-    law = _law(**gains)
+    law = _law(payload_adaptation=PAYLOAD_GAMMA, **gains)
     state, ref = _state_and_ref()
     out = law.update(state, ref, ControlOutput())
     return law.payload, out, ref
@@ -119,10 +127,9 @@ def test_normalised_payload_step_is_the_gradient_over_one_plus_the_regressor_ene
     plain, out, ref = _one_payload_step(payload_norm_nm_per_kg=0)
     norm = 0.3
     scaled, _, _ = _one_payload_step(payload_norm_nm_per_kg=norm)
-    g = SHIPPED.fsmc
     grad = -(out.s2 * ref.payload2 + out.s5 * ref.payload5)
     assert grad > 0                                   # this state raises the estimate (not clipped at 0)
-    assert plain == pytest.approx(g.payload_adaptation * 0.001 * grad, rel=1e-12)
+    assert plain == pytest.approx(PAYLOAD_GAMMA * 0.001 * grad, rel=1e-12)
     energy = ref.payload2 ** 2 + ref.payload5 ** 2
     assert scaled == pytest.approx(plain / (1 + energy / norm ** 2), rel=1e-12)
 
@@ -131,7 +138,7 @@ def test_payload_on_path_freezes_the_estimate_off_the_path_only():
     state, ref = _state_and_ref()
     v = SHIPPED.fsmc.approach_speed_radps / SHIPPED.fsmc.lambda_per_s   # the error band |e| < v/λ
     for offset, learns in ((0.5 * v, True), (2.0 * v, False)):
-        law = _law(payload_on_path=True)
+        law = _law(payload_on_path=True, payload_adaptation=PAYLOAD_GAMMA)
         state.th2 = ref.th2 + offset
         speed = SHIPPED.fsmc.approach_speed_radps   # s = ė + v·tanh(λe/v): keep it inside the boundary layer
         state.w2 = ref.w2 - 0.99 * speed * math.tanh(SHIPPED.fsmc.lambda_per_s * offset / speed)
@@ -155,16 +162,23 @@ def test_shipped_payload_bound_covers_a_2kg_tool_and_is_configurable(tmp_path):
 
 def test_a_2kg_tool_is_learned_and_tracked_at_base_speed():
     """The 2 kg tool the model does not know, on the base-speed circle from rest 13 cm off (the issue's
-    ranges: the reference torque on the true plant stays under 80 % of the limit)."""
+    ranges: the reference torque on the true plant stays under 80 % of the limit). The shipped FSMC learns
+    it as the base parameters' mass at P (control/adapt.py): its rise over the model's is the tool."""
     estimates = []
     scenario = with_changes(named_scenario("fig5-circle-payload"),
                             plant=dataclasses.replace(named_scenario("fig5-circle-payload").plant, payload_kg=2.0))
-    run = simulate(ROBOT_CONFIG, SHIPPED, scenario, "fsmc",
-                   on_cycle=lambda k, step: estimates.append(step.controller.payload))
+
+    bound = []
+
+    def keep(_k, step):
+        estimate = step.controller.estimate
+        estimates.append(estimate.beta[4] - estimate.nominal[4])
+        bound[:] = [estimate.high[4] - estimate.nominal[4]]
+    run = simulate(ROBOT_CONFIG, SHIPPED, scenario, "fsmc", on_cycle=keep)
     m = tracking_metrics(run.data)
     assert m.converged_rms_mm < 0.5 and m.time_to_1mm_s <= 1.0
     assert np.mean(estimates[-1000:]) == pytest.approx(2.0, rel=0.15)
-    assert max(estimates) < SHIPPED.fsmc.payload_max_kg        # never held at the bound
+    assert max(estimates) < bound[0] - 0.1        # never held at the bound (it overshoots to 2.8 kg: docs/model.md)
 
 
 @pytest.mark.parametrize("name", ["smc", "fsmc"])
@@ -190,4 +204,4 @@ def test_the_shipped_sliding_laws_keep_nothing_per_cycle(name):
         cycles(10_000)
         assert sys.getallocatedblocks() - blocks < 20
         assert gc.get_count()[0] - tracked < 5
-    assert law.payload > 0.0                           # the payload estimate did run
+    assert law.estimate.beta != list(law.estimate.nominal) if law.estimate else law.payload > 0.0   # it learned

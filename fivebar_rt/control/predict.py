@@ -39,7 +39,8 @@ class HoldAcceleration:
         self.reset()
 
     def reset(self) -> None:
-        self.last2 = self.last5 = None
+        self.last2: float | None = None
+        self.last5: float | None = None
 
     def at(self, a2: float, a5: float) -> tuple[float, float]:
         last2, last5 = self.last2, self.last5

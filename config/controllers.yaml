@@ -18,12 +18,16 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   sdot_filter_hz: 50.0   # only reported for SMC
   # Beyond the paper (docs/model.md); each 0 gives eq. 5–6 exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
-  payload_adaptation: 50.0       # adaptive tool-payload mass (Slotine–Li)
-  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin (docs/model.md)
+  payload_adaptation: 0.0        # off: the base-parameter estimate below learns the payload with the rest
+  payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin; bounds the mass at P below
+  model_adaptation_per_s: 10.0   # adaptive base parameters (control/adapt.py): the same as FSMC's
+  model_floor_nm: 0.3
+  model_learn_error_rad: 0.03
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
-  approach_speed_radps: 2.0      # far from the path, approach at this joint speed
-  delay_compensation: false      # true holds 100 Hz, but costs the 5 ms payload approach (docs/control-rates.md)
-  stable_rate_hz: [175.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
+  approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
+  delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
+  hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
+  stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   lambda_per_s: 30.0

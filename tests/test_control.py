@@ -208,7 +208,15 @@ def test_ctc_makes_the_model_follow_the_prescribed_error_dynamics():
 
 
 PAPER_LAW = {"disturbance_observer_hz": "0", "payload_adaptation": "0", "friction_adaptation": "0",
-             "approach_speed_radps": "0"}   # the options beyond the paper, all off
+             "approach_speed_radps": "0", "model_adaptation_per_s": "0", "delay_compensation": "false",
+             "hold_feedforward": "false"}   # the options beyond the paper, all off
+# the payload estimate as shipped until the base-parameter estimate replaced it (each law's gain then)
+PAYLOAD_ON = {"smc": {"payload_adaptation": "50", "model_adaptation_per_s": "0"},
+              "fsmc": {"payload_adaptation": "150", "model_adaptation_per_s": "0"}}
+
+
+def _payload_on(controller):
+    return with_overrides(CONTROLLERS, controller, PAYLOAD_ON[controller])
 
 
 def _paper(controller):
@@ -269,8 +277,7 @@ def _payload_estimates(scenario, controller="fsmc", config=CONTROLLERS):
 @pytest.mark.parametrize("controller", ["smc", "fsmc"])
 def test_payload_estimate_converges_to_the_unmodelled_payload(controller):
     """On the nominal plant with the 0.5 kg tool payload the model does not know."""
-    assert getattr(CONTROLLERS, controller).payload_adaptation > 0
-    m, estimates = _payload_estimates("fig4-lemniscate-2x-payload", controller)
+    m, estimates = _payload_estimates("fig4-lemniscate-2x-payload", controller, _payload_on(controller))
     assert np.mean(estimates[-1000:]) == pytest.approx(0.5, rel=0.1)
     assert m.converged_rms_mm < 0.1
     paper, _ = _payload_estimates("fig4-lemniscate-2x-payload", controller, _paper(controller))
@@ -284,23 +291,29 @@ def test_payload_cases_within_1mm_and_the_approach_within_0_6s():
     assert m.time_to_1mm_s <= 0.6
 
 
-def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped():
+@pytest.mark.parametrize("estimate", ["payload", "base parameters"])
+def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped(estimate):
     state, ref = _state_and_ref()
-    law = build_controller("fsmc", ROBOT, CONTROLLERS, 0.001)
+    config = _payload_on("fsmc") if estimate == "payload" else with_overrides(
+        CONTROLLERS, "fsmc", {"delay_compensation": "false", "model_learn_error_rad": "1"})
+    law = build_controller("fsmc", ROBOT, config, 0.001)
+
+    def learned():
+        return law.payload if estimate == "payload" else abs(law.estimate.beta[4] - law.estimate.nominal[4])
     ref.payload2 = -5.0                 # a large regressor (N·m/kg), of the sign that raises the estimate
     w2, state.w2 = state.w2, ref.w2 + 5.0   # s far outside the boundary layer (S = 2.5 rad/s)
     law.update(state, ref, ControlOutput())
-    assert law.payload == 0.0 and law.coulomb2 == 0.0
+    assert learned() == 0.0 and law.coulomb2 == 0.0
     state.w2 = w2                           # inside it: the estimate moves
     out = law.update(state, ref, ControlOutput())
     law.torque_applied(out.tau2, out.tau5)
-    moved = law.payload
+    moved = learned()
     assert moved > 0.0
     out = law.update(state, ref, ControlOutput())
     law.torque_applied(3.8 if out.tau2 > 0 else -3.8, out.tau5)   # clipped by the limit
-    before = law.payload
+    before = learned()
     law.update(state, ref, ControlOutput())
-    assert law.payload == before
+    assert learned() == before
 
 
 def test_observer_tracks_a_ramp_without_lag_and_smooths_quantisation():

@@ -51,6 +51,8 @@ class BaseParameterEstimate:
         self.nominal = tuple(float(b) for b in base_parameters(p)[:5])
         low, high = base_parameter_bounds(robot, payload_max_kg)
         self.low, self.high = tuple(low.tolist()), tuple(high.tolist())
+        self.bounds = self.low + self.high
+        self.lengths = (self.l2, self.l3, self.l4, self.l5)
         self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
         # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
         self.step = rate_per_s * dt * slope_nm_per_radps
@@ -66,7 +68,7 @@ class BaseParameterEstimate:
 
     def model(self, ls, w2: float, w5: float) -> tuple[float, float, float, float, float]:
         """(m11, m12, m22, h2, h5) of the estimated robot at this link state and speed."""
-        l2, l3, l4, l5 = self.l2, self.l3, self.l4, self.l5
+        l2, l3, l4, l5 = self.lengths
         c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
         b1, b2, b3, b4, b5 = self.beta
         # ẍ at q̈ = 0: θ̈₃, θ̈₄ from the loop closure's second derivative, P̈ from P = A + l3·e3 (and −g)
@@ -99,7 +101,7 @@ class BaseParameterEstimate:
         Y is taken at the pose `model` last saw with the reference's speeds and accelerations (w, a):
         desired compensation (Sadegh–Horowitz). Y(q, q̇, q̈_d − λė) would hold −λė, which correlates with
         s = ė + λe itself and drove the payload mass to its bound at 10 ms."""
-        l2, l3, l4, l5 = self.l2, self.l3, self.l4, self.l5
+        l2, l3, l4, l5 = self.lengths
         c2, sin2, c3, s3, c4, s4, c5, sin5, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
         w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
         u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
@@ -114,13 +116,13 @@ class BaseParameterEstimate:
         step = self.step / (self.floor2 + q1 * a2 * a2 + q2 * a5 * a5 + q3 * acc3 * acc3 * (d32 * d32 + d35 * d35)
                             + q4 * acc4 * acc4 * (d42 * d42 + d45 * d45) + q5 * (y52 * y52 + y55 * y55))
         b1, b2, b3, b4, b5 = self.beta
-        # written out, as the step's budget is a few µs: a loop over zip() costs a microsecond here
+        lo1, lo2, lo3, lo4, lo5, hi1, hi2, hi3, hi4, hi5 = self.bounds
+        # written out, as the step's budget is a few µs: a loop, or min() and max(), cost a microsecond here
         b1 -= step * q1 * a2 * s2
         b2 -= step * q2 * a5 * s5
         b3 -= step * q3 * acc3 * (d32 * s2 + d35 * s5)
         b4 -= step * q4 * acc4 * (d42 * s2 + d45 * s5)
         b5 -= step * q5 * (y52 * s2 + y55 * s5)
-        lo1, lo2, lo3, lo4, lo5 = self.low
-        hi1, hi2, hi3, hi4, hi5 = self.high
-        self.beta = [min(max(b1, lo1), hi1), min(max(b2, lo2), hi2), min(max(b3, lo3), hi3),
-                     min(max(b4, lo4), hi4), min(max(b5, lo5), hi5)]
+        self.beta = [lo1 if b1 < lo1 else (hi1 if b1 > hi1 else b1), lo2 if b2 < lo2 else (hi2 if b2 > hi2 else b2),
+                     lo3 if b3 < lo3 else (hi3 if b3 > hi3 else b3), lo4 if b4 < lo4 else (hi4 if b4 > hi4 else b4),
+                     lo5 if b5 < lo5 else (hi5 if b5 > hi5 else b5)]

@@ -15,7 +15,7 @@ from fivebar_rt import cli
 from fivebar_rt import identify as ident
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
-from fivebar_rt.control.build import build_controller, load_controllers
+from fivebar_rt.control.build import build_controller, load_controllers, with_overrides
 from fivebar_rt.model import TABLE1, FiveBar, MotorFriction, RobotConfig, kinematics, load_robot_config
 from fivebar_rt.model import regressor as reg
 from fivebar_rt.replay import closed_loop, load_log, logged_closed_loop_metrics, run_config
@@ -210,7 +210,9 @@ def test_payload_is_separated_with_a_tool_free_baseline(tmp_path):
 
 def law_torques(name, friction):
     model = FiveBar(TABLE1, friction)
-    law = build_controller(name, model, CONTROLLERS, 1e-3)
+    # the predictor off: with it the feed-forward is taken at the predicted speeds (docs/model.md)
+    config = with_overrides(CONTROLLERS, name, {"delay_compensation": "false"})
+    law = build_controller(name, model, config, 1e-3)
     state = JointState(1.75, 1.39, 0.8, -1.1)
     state.links = kinematics.link_state(model.geometry, state.th2, state.th5, model.assembly)
     ref = JointReference(1.74, 1.40, 0.7, -1.0, 2.0, 1.0)

@@ -11,7 +11,9 @@ gradients on s) added to T̂, an approach surface s = ė + v·tanh(λe/v) that
 closes a large error at speed v, and a disturbance observer that adds the
 low-passed torque nothing else explains. A boundary-layer term alone leaves an
 error in proportion to what the model does not know, and its gain cannot grow
-without limit-cycling at 5 ms.
+without limit-cycling at 5 ms. Issue 12 added the adaptive base parameters
+(control/adapt.py: the model itself learned, every mass property), the one-step
+predictor and the hold feed-forward (control/predict.py).
 """
 from __future__ import annotations
 
@@ -132,12 +134,6 @@ class _SlidingBase:
             self.estimate.reset()
         if self.hold is not None:
             self.hold.reset()
-
-    def _command(self, out: ControlOutput, switch2: float, switch5: float) -> ControlOutput:
-        out.switch2, out.switch5 = switch2, switch5
-        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
-        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
-        return out
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
@@ -268,8 +264,11 @@ class SlidingMode(_SlidingBase):
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        switch2, switch5 = -k * tanh(out.s2 / phi), -k * tanh(out.s5 / phi)
-        return self._command(out, switch2, switch5)
+        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
+        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
+        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
+        return out
 
 
 class FuzzySlidingMode(_SlidingBase):
@@ -294,9 +293,11 @@ class FuzzySlidingMode(_SlidingBase):
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
         per = self.sdot_per_inertia
         if per:
-            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
-            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
+            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
+            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
         else:
-            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
-            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
-        return self._command(out, switch2, switch5)
+            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
+            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        out.tau2 = self.commanded2 = out.tau_hat2 + switch2
+        out.tau5 = self.commanded5 = out.tau_hat5 + switch5
+        return out

@@ -47,12 +47,12 @@ class BaseParameterEstimate:
     def __init__(self, robot: FiveBar, rate_per_s: float, floor_nm: float, payload_max_kg: float, dt: float,
                  slope_nm_per_radps: float):
         p = robot.params
-        _, self.l2, self.l3, self.l4, self.l5 = robot.geometry
+        _, l2, l3, l4, l5 = robot.geometry
+        self.lengths = (l2, l3, l4, l5)
         self.nominal = tuple(float(b) for b in base_parameters(p)[:5])
         low, high = base_parameter_bounds(robot, payload_max_kg)
         self.low, self.high = tuple(low.tolist()), tuple(high.tolist())
         self.bounds = self.low + self.high
-        self.lengths = (self.l2, self.l3, self.l4, self.l5)
         self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
         # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
         self.step = rate_per_s * dt * slope_nm_per_radps
@@ -71,7 +71,9 @@ class BaseParameterEstimate:
         l2, l3, l4, l5 = self.lengths
         c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
         b1, b2, b3, b4, b5 = self.beta
-        # ẍ at q̈ = 0: θ̈₃, θ̈₄ from the loop closure's second derivative, P̈ from P = A + l3·e3 (and −g)
+        # ẍ at q̈ = 0: θ̈₃, θ̈₄ from the loop closure's second derivative, P̈ from P = A + l3·e3 (and −g).
+        # `kinematics.convective` and `task_convective` written in, as `dynamics.mass_and_bias` does:
+        # a call costs 0.1–0.25 µs (docs/model.md, "Few calls on the hot path") and the step is over its budget.
         w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
         u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
         rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
@@ -103,6 +105,7 @@ class BaseParameterEstimate:
         s = ė + λe itself and drove the payload mass to its bound at 10 ms."""
         l2, l3, l4, l5 = self.lengths
         c2, sin2, c3, s3, c4, s4, c5, sin5, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
+        # `model`'s convective terms again, at the reference's speeds (written in for the same reason)
         w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
         u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
         rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4

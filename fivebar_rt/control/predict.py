@@ -32,8 +32,8 @@ HOLD_MIDPOINT = 1.5
 
 class HoldAcceleration:
     """The reference acceleration fed forward with the laws' `hold_feedforward`: a + 1.5·Δa, Δa the
-    change since the last sample (the jerk times dt). At 10 ms on a 5 mm corner at 2× the instant's
-    acceleration is the wrong one for most of the hold: 1.33 mm RMS instead of 0.53 (docs/control-rates.md)."""
+    change since the last sample (the jerk times dt). At 10 ms on a 5 mm corner at 2.1× the instant's
+    acceleration is the wrong one for most of the hold: 1.33 mm RMS instead of 0.53 (docs/model.md)."""
 
     def __init__(self):
         self.reset()

@@ -190,6 +190,20 @@ def test_file_size_limit_mid_run_is_a_safe_stop_with_the_reason(tmp_path):
     assert log_path.stat().st_size <= 300_000
 
 
+def test_a_file_size_limit_below_the_ring_is_one_line_before_the_drives_enable(tmp_path):
+    """The ring is refused before it is made: CPython's own failure path prints a resource-tracker traceback."""
+    log_path = tmp_path / "small.mcap"
+    proc = subprocess.run(["prlimit", "--fsize=400000", sys.executable, "-m", "fivebar_rt.cli", "run", "--sim",
+                           "--config", test_config(tmp_path), "--duration", "1", "--log", str(log_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    assert re.search(r"small\.mcap: cannot create the log ring \((\d+) bytes in /dev/shm\): File too large "
+                     r"\(the file-size limit is 400000 bytes\)", lines[0]), lines[0]
+    assert not log_path.exists()
+
+
 def test_every_cycle_is_logged_from_the_first_sync_and_rerun_stays_exact(tmp_path):
     log_path = tmp_path / "r.mcap"
     proc = start("run", "--sim", "--config", test_config(tmp_path), "--duration", "1", "--log", log_path)

@@ -24,6 +24,7 @@ import atexit
 import dataclasses
 import os
 import pickle
+import resource
 import signal
 import subprocess
 import sys
@@ -59,6 +60,24 @@ from .sink import LogError, checked_settings, config_yaml, part_path
 
 if TYPE_CHECKING:   # annotations only: start() imports it
     from multiprocessing import shared_memory
+
+
+SHM_DIR = "/dev/shm"
+
+
+def _ring_room_short(size: int) -> str | None:
+    """Why a ring of `size` bytes cannot be made, before trying: CPython 3.11's SharedMemory, when its
+    ftruncate fails (a file-size limit), unregisters the segment it never registered and the resource
+    tracker prints a KeyError traceback; a full tmpfs gives SIGBUS only when a page is first touched."""
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft != resource.RLIM_INFINITY and size > soft:
+        return f"File too large (the file-size limit is {soft} bytes)"
+    try:
+        st = os.statvfs(SHM_DIR)
+    except OSError:
+        return None   # no such mount: SharedMemory reports what the platform says
+    free = st.f_bavail * st.f_frsize
+    return f"No space left on device ({free} bytes free)" if free < size else None
 
 
 class LogWriter:
@@ -120,6 +139,9 @@ class LogWriter:
         if not self.overwrite and self.path.exists():
             raise LogError(f"{self.path}: file exists; a log is never overwritten: choose another path or move the old run away")
         size = HEADER_BYTES + self._capacity * SLOT
+        short = _ring_room_short(size)
+        if short:
+            raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in {SHM_DIR}): {short}")
         try:
             shm = shared_memory.SharedMemory(create=True, size=size)
         except OSError as exc:   # /dev/shm full, a file-size limit below the ring's size

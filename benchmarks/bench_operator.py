@@ -204,7 +204,7 @@ def flood_main(args, config) -> None:
             if p is not None and p.poll() is None:
                 p.kill()
         server.close()
-        drives.start_thread()
+        drives.stop_thread()   # the master's shutdown polls them itself (its service), as the daemon's does
         master.shutdown()
         drives.close()
         drives.bus.shutdown()

@@ -23,6 +23,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   model_adaptation_per_s: 10.0   # adaptive base parameters (control/adapt.py): the same as FSMC's
   model_floor_nm: 0.3
   model_learn_error_rad: 0.03
+  model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
@@ -32,9 +33,9 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   lambda_per_s: 30.0
   kf_nm: 3.8             # full-scale fuzzy output (the torque limit: fastest reaching)
-  s_range_radps: 3.0     # S: slope 1.5·k_f/S = 1.9 N·m per rad/s at s = 0 (SMC's k/Φ: 2.0)
+  s_range_radps: 2.5     # S: slope 1.5·k_f/S = 2.3 N·m per rad/s at s = 0 (SMC's k/Φ: 2.0); 2 limit-cycles at 10 ms
   sdot_range_radps2: 3000.0  # Ṡ fixed (the paper's normalisation): unused while sdot_rate_scale > 0
-  sdot_rate_scale: 2.0   # Ṡ per axis = 2·k_f/M_ii(q), the rate the full output gives s (docs/fuzzy.md); 0: Ṡ above
+  sdot_rate_scale: 4.0   # Ṡ per axis = 4·k_f/M_ii(q), 4× the rate the full output gives s (docs/fuzzy.md); 0: Ṡ above
   sdot_filter_hz: 3.0    # low-pass on the difference of s (10–25 Hz limit-cycles at 10 ms)
   # Beyond the paper (docs/model.md); each 0 gives the fuzzy SMC of docs/model.md exactly.
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
@@ -45,6 +46,7 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   model_adaptation_per_s: 10.0   # adaptive base parameters (control/adapt.py): every mass property; 20 went unstable at 10 ms
   model_floor_nm: 0.3            # torque floor of the normalised step (0.1: the 2 kg tool overshot to the bound)
   model_learn_error_rad: 0.03    # learns within this joint error (0.1 and 0.01: worse, docs/model.md)
+  model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ: no overshoot (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)

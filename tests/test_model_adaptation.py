@@ -9,6 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
+from support import code_as_of, run_code_of
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.adapt import MASS_RANGE, BaseParameterEstimate, base_parameter_bounds
@@ -77,6 +78,13 @@ def test_the_bounds_hold_every_plant_of_the_extended_ranges_and_clip_the_estimat
     assert any(b in (lo, hi) for b, lo, hi in zip(estimate.beta, low, high))
 
 
+def test_a_step_takes_at_most_a_tenth_of_the_missing_torque_a_period():
+    """r·dt is the fraction of the missing torque one step removes; above 0.1 (r = 20 at 10 ms) it diverged."""
+    for rate, dt, fraction in ((10.0, 0.001, 0.01), (10.0, 0.01, 0.1), (20.0, 0.008, 0.1), (20.0, 0.004, 0.08)):
+        estimate = BaseParameterEstimate(ROBOT, rate, 0.3, 2.5, dt, 1.6)
+        assert estimate.step == pytest.approx(fraction * 1.6, rel=1e-12), (rate, dt)
+
+
 def test_the_rate_and_floor_are_config_keys_with_ranges():
     with pytest.raises(ConfigError, match="model_adaptation_per_s"):
         with_overrides(SHIPPED, "fsmc", {"model_adaptation_per_s": "-1"})
@@ -117,3 +125,63 @@ def test_the_estimate_learns_the_payload_mass(monkeypatch):
     nominal, truth = base_parameters(ROBOT.params)[4], base_parameters(ROBOT.params.scaled(1.3, 1.2, 1.8))[4]
     assert truth > 4 * nominal
     assert laws[0].estimate.beta[4] == pytest.approx(truth, rel=0.25)
+
+
+TOOL_AFTER_APPROACH = "path=line,start=fig5,dt=2ms,speed=1.5,payload=1.5kg,mass=1.2x,inertia=1.3x"
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_learning_on_the_residual_torque_does_not_overshoot_the_tool_mass(law, monkeypatch):
+    """A 1.5 kg tool found at the end of a 13 cm approach. Learning on slope·s, the mass at P keeps rising
+    while s decays after the model is right (half as much again as the plant's); learning on the residual
+    of M·ṡ = switch − Δ (model_residual_hz) it stops at the plant's, and the error over the second half
+    is less than half."""
+    peaks, metrics = {}, {}
+    original = BaseParameterEstimate.model
+    for hz in (0, 10):
+        trace = []
+
+        def model(self, ls, w2, w5):
+            trace.append(self.beta[4])
+            return original(self, ls, w2, w5)
+        monkeypatch.setattr(BaseParameterEstimate, "model", model)
+        metrics[hz] = _run(law, TOOL_AFTER_APPROACH, model_residual_hz=hz)
+        peaks[hz] = max(trace)
+    plant = load_scenario(TOOL_AFTER_APPROACH).plant
+    truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[4]
+    assert peaks[0] > 1.3 * truth
+    assert truth < peaks[10] < 1.1 * truth
+    assert metrics[10].converged_rms_mm < 0.5 * metrics[0].converged_rms_mm
+
+
+def test_the_residual_cut_off_is_a_config_key_with_a_range():
+    with pytest.raises(ConfigError, match="model_residual_hz"):
+        with_overrides(SHIPPED, "fsmc", {"model_residual_hz": "-1"})
+
+
+BEFORE_RESIDUAL = "8400b12"   # main before model_residual_hz
+DIGEST = """
+import hashlib, sys
+import numpy as np
+from fivebar_rt.control.build import load_controllers
+from fivebar_rt.model import load_robot_config
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+gains = load_controllers(sys.argv[1] + "/controllers.yaml")   # both trees: the old tree's shipped gains
+robot = load_robot_config(sys.argv[1] + "/robot.yaml")
+for name, law in (("fig5-circle", "smc"), ("fig5-circle", "fsmc"), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc")):
+    run = simulate(robot, gains, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
+    print(hashlib.sha256(np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]])).tobytes()).hexdigest())
+"""
+
+
+def test_residual_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
+    """The old tree's gains (the base-parameter estimate on, learning on slope·s) in both trees."""
+    before = code_as_of(BEFORE_RESIDUAL, tmp_path, "the code before model_residual_hz")
+    repo = CONFIG_DIR.parent
+    old = run_code_of(before, DIGEST, str(before / "config"), cwd=tmp_path)
+    new = run_code_of(repo, DIGEST, str(before / "config"), cwd=tmp_path)
+    assert len(old) == 3 and old == new
+    # ... and the residual does change them: the comparison can fail
+    on = run_code_of(repo, DIGEST, str(CONFIG_DIR), cwd=tmp_path)
+    assert on[0] != new[0] and on[1] != new[1]

@@ -41,6 +41,9 @@ def base_parameter_bounds(robot: FiveBar, payload_max_kg: float) -> tuple[np.nda
     return corners.min(axis=0), corners.max(axis=0)
 
 
+MAX_STEP_FRACTION = 0.1
+
+
 class BaseParameterEstimate:
     """β̂ and the model it gives; `model` then `learn` once per cycle, in that order."""
 
@@ -54,8 +57,9 @@ class BaseParameterEstimate:
         self.low, self.high = tuple(low.tolist()), tuple(high.tolist())
         self.bounds = self.low + self.high
         self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
-        # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
-        self.step = rate_per_s * dt * slope_nm_per_radps
+        # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it, at most
+        # MAX_STEP_FRACTION a period (a rate of 20 1/s diverged at 10 ms, 10 held: docs/model.md)
+        self.step = min(rate_per_s * dt, MAX_STEP_FRACTION) * slope_nm_per_radps
         self.floor2 = floor_nm * floor_nm
         (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0
         if self.gx or self.gy:

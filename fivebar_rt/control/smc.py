@@ -64,6 +64,9 @@ class SlidingGains:
     model_floor_nm: float = checked(0.1, _GAIN_NM, "a positive torque floor of the normalisation")
     model_learn_error_rad: float = checked(0.03, Range(0.0, 1.0, "rad", low_open=True),
                                            "a positive joint error below which the estimate learns")
+    # > 0: the estimate learns on the torque the model misses, from s's own dynamics M·ṡ = switch − Δ with
+    # ṡ and the switching torque low-passed alike at this cut-off, instead of on slope·s alone (0)
+    model_residual_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
@@ -117,6 +120,10 @@ class _SlidingBase:
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.learn_band = gains.model_learn_error_rad
+        # capped at a twentieth of the sample rate, as the observer's: at 10 ms 10 Hz diverged (docs/model.md)
+        self.residual_alpha = (1.0 - math.exp(-2.0 * math.pi * min(gains.model_residual_hz, 0.05 / dt) * dt)
+                               if self.estimate is not None else 0.0)
+        self.inv_slope = 1.0 / self.slope_nm_per_radps()
         self.reset()
 
     def reset(self) -> None:
@@ -130,6 +137,8 @@ class _SlidingBase:
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
         self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
+        self.switch2 = self.switch5 = 0.0   # the switching torques in flight (as the limit left them)
+        self.s_lp2 = self.s_lp5 = self.switch_lp2 = self.switch_lp5 = 0.0   # model_residual_hz's low-passes
         if self.estimate is not None:
             self.estimate.reset()
         if self.hold is not None:
@@ -142,6 +151,8 @@ class _SlidingBase:
             a = self.applied
             a[2], a[3], a[0], a[1] = a[0], a[1], tau2, tau5
         d2, d5 = tau2 - self.commanded2, tau5 - self.commanded5
+        self.switch2 += d2   # the switching torque that acts is what the limit left of it
+        self.switch5 += d5
         if d2 > CLIP_TOL_NM or d2 < -CLIP_TOL_NM or d5 > CLIP_TOL_NM or d5 < -CLIP_TOL_NM:   # abs() is a call
             self.clipped = 2
         elif self.clipped:
@@ -178,6 +189,21 @@ class _SlidingBase:
             s2, s5 = ed2 + lam * e2, ed5 + lam * e5
             lam2 = lam5 = lam
         prev2 = self.prev_s2
+        r2, r5 = s2, s5   # what the estimate learns on: slope·s is the torque the model misses, near ṡ = 0
+        if self.residual_alpha:
+            # Learning on slope·s alone keeps integrating while s decays after the model is right: the
+            # estimate overshoots. M·ṡ = switch − Δ gives Δ itself, ṡ and the switching torque in flight
+            # low-passed alike (the predicted s moves under the torque in flight). M̂ multiplies ṡ: a
+            # derivative of M̂·s would feed the estimate's own steps back into it.
+            alpha = self.residual_alpha
+            old2, old5 = (s2, s5) if prev2 is None else (self.s_lp2, self.s_lp5)
+            self.s_lp2, self.s_lp5 = new2, new5 = old2 + alpha * (s2 - old2), old5 + alpha * (s5 - old5)
+            self.switch_lp2 += alpha * (self.switch2 - self.switch_lp2)
+            self.switch_lp5 += alpha * (self.switch5 - self.switch_lp5)
+            ds2, ds5 = (new2 - old2) / self.dt, (new5 - old5) / self.dt
+            inv = self.inv_slope
+            r2 = (m11 * ds2 + m12 * ds5 - self.switch_lp2) * inv
+            r5 = (m12 * ds2 + m22 * ds5 - self.switch_lp5) * inv
         if prev2 is not None:
             alpha, dt = self.sdot_alpha, self.dt
             self.sdot2 += alpha * ((s2 - prev2) / dt - self.sdot2)
@@ -195,8 +221,8 @@ class _SlidingBase:
             adapt = not self.clipped and -band < s2 < band and -band < s5 < band
             if estimate is not None and adapt:
                 eb = self.learn_band   # near the path only: the approach's residuals are not the model's
-                if -eb < e2 < eb and -eb < e5 < eb:
-                    estimate.learn(ref.w2, ref.w5, ref.a2, ref.a5, s2, s5)
+                if -eb < e2 < eb and -eb < e5 < eb and -band < r2 < band and -band < r5 < band:
+                    estimate.learn(ref.w2, ref.w5, ref.a2, ref.a5, r2, r5)
             if self.gamma:
                 # Payload torque m·Y, Y = Jᵀp̈_d on the reference (desired compensation, tabulated
                 # with it); the estimate m takes one Slotine–Li gradient step.
@@ -264,8 +290,8 @@ class SlidingMode(_SlidingBase):
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
-        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        out.switch2 = self.switch2 = switch2 = -k * tanh(out.s2 / phi)
+        out.switch5 = self.switch5 = switch5 = -k * tanh(out.s5 / phi)
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out
@@ -298,6 +324,7 @@ class FuzzySlidingMode(_SlidingBase):
         else:
             out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
             out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        self.switch2, self.switch5 = switch2, switch5
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out

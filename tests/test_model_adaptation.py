@@ -141,7 +141,7 @@ def test_learning_on_the_residual_torque_does_not_overshoot_the_tool_mass(law, m
     for hz in (0, 10):
         trace = []
 
-        def model(self, ls, w2, w5):
+        def model(self, ls, w2, w5, trace=trace):
             trace.append(self.beta[4])
             return original(self, ls, w2, w5)
         monkeypatch.setattr(BaseParameterEstimate, "model", model)

@@ -291,10 +291,10 @@ def write_doc(results, controllers, table, checks, speeds, wall, where, load):
         "bounded at 1 kg (it overshot at the end of an approach).",
         "- Until issue 12, Ṡ ≤ 200 rad/s² amplified the noise of ṡ into torque (median TV ×1.8, and limit cycles at "
         "5 ms), so Ṡ stayed at 3000 rad/s² and |ṡ/Ṡ| under 1 % of its range: in effect the rule table's ṡ = 0 "
-        "row. Since, `sdot_rate_scale` = 2 normalises ṡ per axis by the reaching rate 2·k_f/M_ii(q) "
-        "(55–85 rad/s² per unit, docs/fuzzy.md): with ṡ removed again the worst RMS here is 0.339 mm instead of "
-        "0.264, the worst approach 0.651 s instead of 0.560; the price is the torque variation (median 6.6 → 8.5 "
-        "N·m/s) and the lowest loop rate (200 Hz instead of 150, docs/control-rates.md).",
+        "row. Since, `sdot_rate_scale` c normalises ṡ per axis by the reaching rate c·k_f/M_ii(q) (docs/fuzzy.md). "
+        "With the estimate learning on the residual torque (`model_residual_hz`, docs/model.md), S = 2.5 and c = 4: "
+        "with ṡ removed the worst approach here is 0.590 s instead of 0.394, the worst RMS 0.289 mm instead of "
+        "0.271; the price is the torque variation (FSMC/SMC median 1.28 above).",
         "- Payload up to 2 kg (issue 12 §3): the bound is 2.5 kg, and the payload estimate takes a normalised "
         "gradient step γ·dt·sᵀY/(1 + |Y|²/Y₀²) (γ = 150, Y₀ = 1 N·m/kg: the plain γ = 50's rate on the 2× paths, "
         "3× it on slow ones) and learns only on the path (docs/model.md).",

@@ -294,8 +294,9 @@ def test_payload_cases_within_1mm_and_the_approach_within_0_6s():
 @pytest.mark.parametrize("estimate", ["payload", "base parameters"])
 def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped(estimate):
     state, ref = _state_and_ref()
+    # learning on slope·s (model_residual_hz 0): the residual would see this test's jumps of s as transients
     config = _payload_on("fsmc") if estimate == "payload" else with_overrides(
-        CONTROLLERS, "fsmc", {"delay_compensation": "false", "model_learn_error_rad": "1"})
+        CONTROLLERS, "fsmc", {"delay_compensation": "false", "model_learn_error_rad": "1", "model_residual_hz": "0"})
     law = build_controller("fsmc", ROBOT, config, 0.001)
 
     def learned():

@@ -728,9 +728,10 @@ def test_with_no_daemon_the_client_says_so(no_daemon):
     assert run.returncode == 1 and run.stderr.startswith("fivebar-rt: error: no daemon: no control socket at ")
 
 
-def test_an_operator_outside_the_group_is_told_which_group_to_join(tmp_path):
+def test_an_operator_outside_the_group_is_told_what_gets_it_through(tmp_path):
     """The daemon's folder is 0750 root:root; nobody cannot enter it. It used to be told "no daemon" and sent on
-    to the fallback; now it is told which group to join, and with that group it gets through."""
+    to the fallback; now it is told the socket is root's only (run as root, or the daemon as the service, whose
+    group is fivebar), and with that group it gets through."""
     base = Path(tempfile.mkdtemp(prefix="fbgrp-", dir="/tmp"))
     try:
         os.chmod(base, 0o755)
@@ -754,9 +755,10 @@ def test_an_operator_outside_the_group_is_told_which_group_to_join(tmp_path):
         finally:
             server.close()
         assert outside.returncode == 1 and outside.stderr.count("\n") == 1, outside.stderr
-        assert outside.stderr.startswith(f"fivebar-rt: error: permission denied on {sock}: nobody is not in group "
-                                         "root"), outside.stderr
-        assert "usermod -aG root nobody" in outside.stderr
+        # the folder is root's: joining group root is no advice to give
+        assert outside.stderr.startswith(f"fivebar-rt: error: permission denied on {sock}: the daemon's socket is "
+                                         "for group root only"), outside.stderr
+        assert "usermod" not in outside.stderr and "group fivebar" in outside.stderr
         assert inside.returncode == 0, inside.stderr
         assert json.loads(inside.stdout)["state"] == "track"
     finally:

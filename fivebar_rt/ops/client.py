@@ -98,6 +98,10 @@ def _permission_text(path: str) -> str:
     except KeyError:
         group = f"gid {gid}"
     user = _name(os.geteuid())
+    if gid == 0:   # a daemon started by hand as root: joining group root would give far more than the socket
+        return (f"permission denied on {path}: the daemon's socket is for group root only (a daemon started by "
+                f"hand as root); run this as root, or run the daemon as the service (systemd/fivebar-rt.service), "
+                f"whose socket is for group {SERVICE_USER} (docs/operator.md §4)")
     return (f"permission denied on {path}: {user} is not in group {group}, which the daemon's socket is for; "
             f"ask an administrator for `sudo usermod -aG {group} {user}`, then log in again (docs/operator.md §4)")
 

@@ -290,8 +290,9 @@ class SlidingMode(_SlidingBase):
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        out.switch2 = self.switch2 = switch2 = -k * tanh(out.s2 / phi)
-        out.switch5 = self.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
+        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        self.switch2, self.switch5 = switch2, switch5
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5
         return out

@@ -144,7 +144,7 @@ class LogWriter:
             raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in {SHM_DIR}): {short}")
         try:
             shm = shared_memory.SharedMemory(create=True, size=size)
-        except OSError as exc:   # /dev/shm full, a file-size limit below the ring's size
+        except OSError as exc:   # what the checks above cannot see (e.g. no permission in /dev/shm)
             raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in /dev/shm): "
                            f"{exc.strerror or exc}") from None
         self._shm = shm

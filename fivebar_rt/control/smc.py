@@ -90,6 +90,11 @@ class FSMCGains(SlidingGains):
     sdot_rate_scale: float = checked(0.0, Range(0.0, 100.0), "a scale of the reaching rate k_f/M (0 = off)")
 
 
+def _low_pass_alpha(cutoff_hz: float, dt: float) -> float:
+    """The gain of a discrete first-order low-pass at this cut-off and period."""
+    return 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt)
+
+
 class _SlidingBase:
     band: float     # the boundary layer's half-width in s (rad/s): each law sets its own
 
@@ -102,9 +107,10 @@ class _SlidingBase:
         self.mass_and_bias = robot.mass_and_bias_at
         self.friction = robot.friction   # the model's identified motor friction, fed forward in T̂ (None: none)
         self.lam, self.speed = gains.lambda_per_s, gains.approach_speed_radps
-        # Discrete first-order low-passes with the configured cut-offs.
-        self.sdot_alpha = 1.0 - math.exp(-2.0 * math.pi * gains.sdot_filter_hz * dt)
-        self.dob_alpha = 1.0 - math.exp(-2.0 * math.pi * min(gains.disturbance_observer_hz, 0.05 / dt) * dt)
+        # Discrete first-order low-passes with the configured cut-offs (the observers' capped at a
+        # twentieth of the sample rate: at 10 ms the residual's 10 Hz diverged, docs/model.md).
+        self.sdot_alpha = _low_pass_alpha(gains.sdot_filter_hz, dt)
+        self.dob_alpha = _low_pass_alpha(min(gains.disturbance_observer_hz, 0.05 / dt), dt)
         self.gamma, self.payload_max = gains.payload_adaptation, gains.payload_max_kg
         self.gamma_f = gains.friction_adaptation
         self.payload_step, self.friction_step = self.gamma * dt, self.gamma_f * dt
@@ -120,8 +126,7 @@ class _SlidingBase:
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.learn_band = gains.model_learn_error_rad
-        # capped at a twentieth of the sample rate, as the observer's: at 10 ms 10 Hz diverged (docs/model.md)
-        self.residual_alpha = (1.0 - math.exp(-2.0 * math.pi * min(gains.model_residual_hz, 0.05 / dt) * dt)
+        self.residual_alpha = (_low_pass_alpha(min(gains.model_residual_hz, 0.05 / dt), dt)
                                if self.estimate is not None else 0.0)
         self.inv_slope = 1.0 / self.slope_nm_per_radps()
         self.reset()
@@ -138,7 +143,7 @@ class _SlidingBase:
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
         self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
         self.switch2 = self.switch5 = 0.0   # the switching torques in flight (as the limit left them)
-        self.s_lp2 = self.s_lp5 = self.switch_lp2 = self.switch_lp5 = 0.0   # model_residual_hz's low-passes
+        self.residual_sdot2 = self.residual_sdot5 = self.switch_lp2 = self.switch_lp5 = 0.0   # model_residual_hz's
         if self.estimate is not None:
             self.estimate.reset()
         if self.hold is not None:
@@ -189,26 +194,27 @@ class _SlidingBase:
             s2, s5 = ed2 + lam * e2, ed5 + lam * e5
             lam2 = lam5 = lam
         prev2 = self.prev_s2
+        residual = self.residual_alpha
+        if prev2 is not None:
+            alpha, dt = self.sdot_alpha, self.dt
+            ds2, ds5 = (s2 - prev2) / dt, (s5 - self.prev_s5) / dt
+            self.sdot2 += alpha * (ds2 - self.sdot2)
+            self.sdot5 += alpha * (ds5 - self.sdot5)
+            if residual:
+                self.residual_sdot2 += residual * (ds2 - self.residual_sdot2)
+                self.residual_sdot5 += residual * (ds5 - self.residual_sdot5)
+        self.prev_s2, self.prev_s5 = s2, s5
         r2, r5 = s2, s5   # what the estimate learns on: slope·s is the torque the model misses, near ṡ = 0
-        if self.residual_alpha:
+        if residual:
             # Learning on slope·s alone keeps integrating while s decays after the model is right: the
             # estimate overshoots. M·ṡ = switch − Δ gives Δ itself, ṡ and the switching torque in flight
             # low-passed alike (the predicted s moves under the torque in flight). M̂ multiplies ṡ: a
             # derivative of M̂·s would feed the estimate's own steps back into it.
-            alpha = self.residual_alpha
-            old2, old5 = (s2, s5) if prev2 is None else (self.s_lp2, self.s_lp5)
-            self.s_lp2, self.s_lp5 = new2, new5 = old2 + alpha * (s2 - old2), old5 + alpha * (s5 - old5)
-            self.switch_lp2 += alpha * (self.switch2 - self.switch_lp2)
-            self.switch_lp5 += alpha * (self.switch5 - self.switch_lp5)
-            ds2, ds5 = (new2 - old2) / self.dt, (new5 - old5) / self.dt
-            inv = self.inv_slope
-            r2 = (m11 * ds2 + m12 * ds5 - self.switch_lp2) * inv
-            r5 = (m12 * ds2 + m22 * ds5 - self.switch_lp5) * inv
-        if prev2 is not None:
-            alpha, dt = self.sdot_alpha, self.dt
-            self.sdot2 += alpha * ((s2 - prev2) / dt - self.sdot2)
-            self.sdot5 += alpha * ((s5 - self.prev_s5) / dt - self.sdot5)
-        self.prev_s2, self.prev_s5 = s2, s5
+            self.switch_lp2 += residual * (self.switch2 - self.switch_lp2)
+            self.switch_lp5 += residual * (self.switch5 - self.switch_lp5)
+            rs2, rs5, inv = self.residual_sdot2, self.residual_sdot5, self.inv_slope
+            r2 = (m11 * rs2 + m12 * rs5 - self.switch_lp2) * inv
+            r5 = (m12 * rs2 + m22 * rs5 - self.switch_lp5) * inv
         a2, a5 = ref.a2, ref.a5
         if self.hold is not None:
             a2, a5 = self.hold.at(a2, a5)

@@ -6,9 +6,11 @@ So one estimate β̂ covers all of it where the payload estimate covers one mass
 
     M̂ = Σ βⱼ·Jⱼᵀ Jⱼ,   ĥ = Σ βⱼ·Jⱼᵀ cⱼ   (xⱼ = θ₂, θ₅, θ₃, θ₄, P;  Jⱼ = ∂xⱼ/∂q,  cⱼ = ẍⱼ at q̈ = 0)
 
-and, after the law has its v = q̈_d − λė and s, one normalised Slotine–Li gradient step on the columns
-Yⱼ = Jⱼᵀ(Jⱼ v + cⱼ) of Y(q, q̇, v). Each parameter steps in its own scale σⱼ (half the width of its
-bounds), so the payload mass and the link inertias, 2 kg and 0.01 kg·m², learn in the same time.
+and, after the law has its s, one normalised Slotine–Li gradient step on the columns Yⱼ of the
+regressor at the measured pose with the reference's speeds and accelerations (desired compensation),
+along s or, with the law's `model_residual_hz`, along the residual torque it computes (control/smc.py).
+Each parameter steps in its own scale σⱼ (half the width of its bounds), so the payload mass and the
+link inertias, 2 kg and 0.01 kg·m², learn in the same time.
 The bounds are what masses and inertias from `MASS_RANGE` of the model's, with a payload from 0 to
 payload_max_kg, can give: M̂ stays a physical robot's.
 """
@@ -24,6 +26,8 @@ from ..model.regressor import base_parameters
 
 #: each link mass and inertia of the true robot is assumed within this factor of the model's
 MASS_RANGE = (0.5, 2.0)
+#: a step removes at most this fraction of the missing torque a period (r = 20 1/s diverged at 10 ms)
+MAX_STEP_FRACTION = 0.1
 _MASS_FIELDS = ("m3_kg", "m4_kg", "jo2_kgm2", "jo5_kgm2", "j3_kgm2", "j4_kgm2")
 
 
@@ -41,9 +45,6 @@ def base_parameter_bounds(robot: FiveBar, payload_max_kg: float) -> tuple[np.nda
     return corners.min(axis=0), corners.max(axis=0)
 
 
-MAX_STEP_FRACTION = 0.1
-
-
 class BaseParameterEstimate:
     """β̂ and the model it gives; `model` then `learn` once per cycle, in that order."""
 
@@ -57,8 +58,8 @@ class BaseParameterEstimate:
         self.low, self.high = tuple(low.tolist()), tuple(high.tolist())
         self.bounds = self.low + self.high
         self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
-        # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it, at most
-        # MAX_STEP_FRACTION a period (a rate of 20 1/s diverged at 10 ms, 10 held: docs/model.md)
+        # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
+        # (at most MAX_STEP_FRACTION; docs/model.md)
         self.step = min(rate_per_s * dt, MAX_STEP_FRACTION) * slope_nm_per_radps
         self.floor2 = floor_nm * floor_nm
         (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0

@@ -65,7 +65,7 @@ if TYPE_CHECKING:   # annotations only: start() imports it
 SHM_DIR = "/dev/shm"
 
 
-def _ring_room_short(size: int) -> str | None:
+def _why_the_ring_cannot_fit(size: int) -> str | None:
     """Why a ring of `size` bytes cannot be made, before trying: CPython 3.11's SharedMemory, when its
     ftruncate fails (a file-size limit), unregisters the segment it never registered and the resource
     tracker prints a KeyError traceback; a full tmpfs gives SIGBUS only when a page is first touched."""
@@ -139,9 +139,9 @@ class LogWriter:
         if not self.overwrite and self.path.exists():
             raise LogError(f"{self.path}: file exists; a log is never overwritten: choose another path or move the old run away")
         size = HEADER_BYTES + self._capacity * SLOT
-        short = _ring_room_short(size)
-        if short:
-            raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in {SHM_DIR}): {short}")
+        why = _why_the_ring_cannot_fit(size)
+        if why:
+            raise LogError(f"{self.path}: cannot create the log ring ({size} bytes in {SHM_DIR}): {why}")
         try:
             shm = shared_memory.SharedMemory(create=True, size=size)
         except OSError as exc:   # what the checks above cannot see (e.g. no permission in /dev/shm)

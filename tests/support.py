@@ -1,4 +1,5 @@
 """Helpers shared by the tests that start real processes."""
+import hashlib
 import shutil
 import socket
 import subprocess
@@ -6,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fivebar_rt.config import CONFIG_DIR
@@ -67,3 +69,33 @@ def run_code_of(source: Path, code: str, *args: str, cwd: Path) -> list[str]:
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     return out.stdout.split()
+
+
+def torque_digest(data) -> str:
+    """One sha256 of both torque columns of a run's data: equal digests are equal torques, bit for bit."""
+    return hashlib.sha256(np.ascontiguousarray(np.stack([data["tau2"], data["tau5"]])).tobytes()).hexdigest()
+
+
+# Run in the tree under test (its own fivebar_rt): the gains of the config directory argv[1], each case's
+# gains changed where that tree's law has them (an option it lacks is off there), 1.5 s of the scenario.
+_TORQUE_DIGESTS = """
+import dataclasses, hashlib, sys
+import numpy as np
+from fivebar_rt.control.build import load_controllers
+from fivebar_rt.model import load_robot_config
+from fivebar_rt.scenario import named_scenario, with_changes
+from fivebar_rt.simulate import simulate
+base = load_controllers(sys.argv[1] + "/controllers.yaml")
+robot = load_robot_config(sys.argv[1] + "/robot.yaml")
+for name, law, changes in CASES:
+    gains = getattr(base, law)
+    gains = dataclasses.replace(gains, **{k: v for k, v in changes.items() if hasattr(gains, k)})
+    run = simulate(robot, dataclasses.replace(base, **{law: gains}), with_changes(named_scenario(name), duration_s=1.5),
+                   law, compiled=False)
+    print(hashlib.sha256(np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]])).tobytes()).hexdigest())
+"""
+
+
+def torque_digests(source: Path, config: Path, cases, cwd: Path) -> list[str]:
+    """`torque_digest` of each (scenario, law, {gain: value}) run by the code in `source` on `config`'s gains."""
+    return run_code_of(source, f"CASES = {cases!r}\n" + _TORQUE_DIGESTS, str(config), cwd=cwd)

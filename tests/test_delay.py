@@ -5,7 +5,6 @@ drives both hold it back a period). With `delay_compensation` a law controls the
 on; off, it is the paper's law bit for bit.
 """
 import dataclasses
-import hashlib
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from support import code_as_of, daemon_config_copy, run_code_of
+from support import code_as_of, daemon_config_copy, torque_digest, torque_digests
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
@@ -41,33 +40,16 @@ def predictor(controllers, on: bool, **changes):
 
 
 # The same cases, run by this tree with the predictor off and by the code before it (a subprocess on
-# `git archive BEFORE`): one sha256 per run of both torque columns.
-DIGEST = """
-import dataclasses, hashlib, sys
-import numpy as np
-from fivebar_rt.config import CONFIG_DIR
-from fivebar_rt.control.build import load_controllers
-from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import load_scenario, named_scenario, with_changes
-from fivebar_rt.simulate import simulate
-base = load_controllers(sys.argv[1] + "/controllers.yaml")   # both trees: the gains of the old one
-off = {"delay_compensation": False} if hasattr(base.ctc, "delay_compensation") else {}
-robot = load_robot_config(sys.argv[1] + "/robot.yaml")
-for name, law, extra in CASES:
-    c = dataclasses.replace(base, **{n: dataclasses.replace(getattr(base, n), **off, **(extra if n == law else {}))
-                                     for n in ("ctc", "smc", "fsmc")})
-    run = simulate(robot, c, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
-    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
-    print(hashlib.sha256(tau.tobytes()).hexdigest())
-"""
+# `git archive BEFORE`), both on the old tree's gains.
 CASES = [("fig5-circle", "ctc", {}), ("fig5-circle", "smc", {}), ("fig5-circle", "fsmc", {}),
          ("fig6-lemniscate-2x-dt5-mismatch-payload", "smc", {}),
          ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {"disturbance_observer_hz": 20.0}),
          ("fig4-line-dt2-mismatch", "ctc", {})]
+CASES = [(name, law, {"delay_compensation": False, **changes}) for name, law, changes in CASES]
 
 
 def digests(source: Path, config: Path, cwd: Path) -> list[str]:
-    return run_code_of(source, f"CASES = {CASES!r}\n" + DIGEST, str(config), cwd=cwd)
+    return torque_digests(source, config, CASES, cwd)
 
 
 def test_off_gives_the_torques_of_the_code_before_the_predictor_bit_for_bit(tmp_path):
@@ -77,8 +59,7 @@ def test_off_gives_the_torques_of_the_code_before_the_predictor_bit_for_bit(tmp_
     # ... and the predictor does change them: the comparison can fail
     on = predictor(SHIPPED, True)
     run = simulate(ROBOT, on, with_changes(named_scenario("fig5-circle"), duration_s=1.5), "fsmc", compiled=False)
-    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
-    assert hashlib.sha256(tau.tobytes()).hexdigest() != new[2]
+    assert torque_digest(run.data) != new[2]
 
 
 def test_prediction_is_where_the_model_takes_the_robot_in_one_period():

@@ -5,14 +5,13 @@ run from `git archive`); on, each does what docs/fuzzy.md and docs/model.md say,
 the model's M and the regressor computed here independently.
 """
 import dataclasses
-import hashlib
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import code_as_of, run_code_of
+from support import code_as_of, torque_digest, torque_digests
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
@@ -30,25 +29,7 @@ ROBOT = FiveBar(ROBOT_CONFIG.robot)
 SHIPPED = load_controllers(CONFIG_DIR / "controllers.yaml")
 NEW_OFF = {"sdot_rate_scale": 0.0, "payload_norm_nm_per_kg": 0.0, "payload_on_path": False}
 
-# Both trees run the gains of the old tree (the new options absent there, set off here): one sha256 per
-# run of both torque columns.
-DIGEST = """
-import dataclasses, hashlib, sys
-import numpy as np
-from fivebar_rt.control.build import load_controllers
-from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import named_scenario, with_changes
-from fivebar_rt.simulate import simulate
-base = load_controllers(sys.argv[1] + "/controllers.yaml")
-robot = load_robot_config(sys.argv[1] + "/robot.yaml")
-for name, law, extra in CASES:
-    gains = getattr(base, law)
-    extra = {k: v for k, v in {**NEW_OFF, **extra}.items() if hasattr(gains, k)}
-    c = dataclasses.replace(base, **{law: dataclasses.replace(gains, **extra)})
-    run = simulate(robot, c, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
-    tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
-    print(hashlib.sha256(tau.tobytes()).hexdigest())
-"""
+# Both trees run the gains of the old tree (the new options absent there, set off here).
 CASES = [("fig5-circle-payload", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
          ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {"delay_compensation": True}),
          ("fig5-line-mismatch-payload", "smc", {}),
@@ -57,7 +38,7 @@ CASES = [("fig5-circle-payload", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-
 
 
 def digests(source: Path, config: Path, cwd: Path) -> list[str]:
-    return run_code_of(source, f"CASES = {CASES!r}\nNEW_OFF = {NEW_OFF!r}\n" + DIGEST, str(config), cwd=cwd)
+    return torque_digests(source, config, [(name, law, {**NEW_OFF, **changes}) for name, law, changes in CASES], cwd)
 
 
 def test_every_new_option_off_gives_the_torques_of_before_bit_for_bit(tmp_path):
@@ -70,8 +51,7 @@ def test_every_new_option_off_gives_the_torques_of_before_bit_for_bit(tmp_path):
         c = dataclasses.replace(base, fsmc=dataclasses.replace(base.fsmc, **{**NEW_OFF, **change}))
         run = simulate(ROBOT_CONFIG, c, with_changes(named_scenario(CASES[0][0]), duration_s=1.5), "fsmc",
                        compiled=False)
-        tau = np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]]))
-        assert hashlib.sha256(tau.tobytes()).hexdigest() != new[0], change
+        assert torque_digest(run.data) != new[0], change
 
 
 def _state_and_ref():

@@ -9,7 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
-from support import code_as_of, run_code_of
+from support import code_as_of, torque_digests
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.adapt import MASS_RANGE, BaseParameterEstimate, base_parameter_bounds
@@ -160,28 +160,17 @@ def test_the_residual_cut_off_is_a_config_key_with_a_range():
 
 
 BEFORE_RESIDUAL = "8400b12"   # main before model_residual_hz
-DIGEST = """
-import hashlib, sys
-import numpy as np
-from fivebar_rt.control.build import load_controllers
-from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import named_scenario, with_changes
-from fivebar_rt.simulate import simulate
-gains = load_controllers(sys.argv[1] + "/controllers.yaml")   # both trees: the old tree's shipped gains
-robot = load_robot_config(sys.argv[1] + "/robot.yaml")
-for name, law in (("fig5-circle", "smc"), ("fig5-circle", "fsmc"), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc")):
-    run = simulate(robot, gains, with_changes(named_scenario(name), duration_s=1.5), law, compiled=False)
-    print(hashlib.sha256(np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]])).tobytes()).hexdigest())
-"""
+# the old tree's shipped gains in both trees (the base-parameter estimate on, learning on slope·s)
+CASES = [("fig5-circle", "smc", {}), ("fig5-circle", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {})]
 
 
 def test_residual_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
     """The old tree's gains (the base-parameter estimate on, learning on slope·s) in both trees."""
     before = code_as_of(BEFORE_RESIDUAL, tmp_path, "the code before model_residual_hz")
     repo = CONFIG_DIR.parent
-    old = run_code_of(before, DIGEST, str(before / "config"), cwd=tmp_path)
-    new = run_code_of(repo, DIGEST, str(before / "config"), cwd=tmp_path)
+    old = torque_digests(before, before / "config", CASES, tmp_path)
+    new = torque_digests(repo, before / "config", CASES, tmp_path)
     assert len(old) == 3 and old == new
     # ... and the residual does change them: the comparison can fail
-    on = run_code_of(repo, DIGEST, str(CONFIG_DIR), cwd=tmp_path)
+    on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)
     assert on[0] != new[0] and on[1] != new[1]

@@ -28,6 +28,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
+  hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
@@ -51,4 +52,5 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
+  hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

@@ -17,7 +17,7 @@ from support import code_as_of, daemon_config_copy, torque_digest, torque_digest
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
 from fivebar_rt.control.build import CONTROLLER_NAMES, build_controller, load_controllers
-from fivebar_rt.control.predict import HoldAcceleration, ahead
+from fivebar_rt.control.predict import HoldAcceleration, HoldModel, ahead
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.replay import tracking_metrics
@@ -161,6 +161,63 @@ def test_hold_feedforward_halves_the_corner_error_at_10_ms():
     on = tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, fsmc={**base, "hold_feedforward": True}),
                                    scenario, "fsmc").data)
     assert on.converged_rms_mm < 0.6 * off.converged_rms_mm, (on, off)
+
+
+LEMNISCATE_10MS = "path=lemniscate,x=186mm,y=337mm,size=53mm,aspect=1.15,dt=10ms,speed=2.1x"
+
+
+def test_hold_model_is_the_mean_model_over_the_period_the_torque_acts():
+    """Along the 2.1× lemniscate at 10 ms: M and h extrapolated from samples k−1 and k against their mean
+    over [k+1, k+2], integrated on a fine grid of the reference itself (the model's own mass_and_bias)."""
+    robot = FiveBar(ROBOT.robot)
+    dt = 0.01
+    trajectory = joint_trajectory(robot, TaskPath(load_scenario(LEMNISCATE_10MS).path), dt)
+
+    def model_at(t):
+        r = trajectory.reference(t, JointReference())
+        return np.array(robot.mass_and_bias_at(robot.link_state(r.th2, r.th5), r.w2, r.w5))
+
+    hold = HoldModel()
+    off_hold, off_sample = [], []
+    for k in range(100, 160):
+        sampled = model_at(k * dt)
+        got = np.array(hold.at(*sampled, True))
+        if k == 100:
+            assert np.array_equal(got, sampled)   # no last sample yet: the sample's
+            continue
+        mean = np.mean([model_at((k + 1 + (i + 0.5) / 50) * dt) for i in range(50)], axis=0)
+        off_hold.append(got - mean)
+        off_sample.append(sampled - mean)
+    rms_hold, rms_sample = (np.sqrt(np.mean(np.square(e), axis=0)) for e in (off_hold, off_sample))
+    assert np.all(rms_hold < 0.4 * rms_sample), (rms_hold, rms_sample)   # M 0.22×, h 0.34×
+    hold.at(*model_at(0.0), True)
+    assert hold.at(*model_at(dt), False) == tuple(model_at(dt))   # not valid: the sample's
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_hold_model_on_the_exact_model_cuts_the_10_ms_lemniscate_error(law):
+    """The model known exactly (the daemon's nominal plant, no tool, no friction): what is left at 10 ms
+    is sampling. Off: 0.85 mm RMS over the second half (FSMC), on: 0.28."""
+    scenario = load_scenario(LEMNISCATE_10MS)
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"hold_model": on}}),
+                                          scenario, law).data) for on in (False, True)}
+    assert runs[True].converged_rms_mm < 0.5 * runs[False].converged_rms_mm, runs
+    assert runs[True].converged_max_mm < 1.0 < runs[False].converged_max_mm, runs
+
+
+BEFORE_HOLD_MODEL = "5dc05ac"   # main before hold_model
+HOLD_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
+              ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
+
+
+def test_hold_model_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
+    """The old tree's shipped gains (which have no hold_model: off) in both trees."""
+    before = code_as_of(BEFORE_HOLD_MODEL, tmp_path, "the code before hold_model")
+    old = torque_digests(before, before / "config", HOLD_CASES, tmp_path)
+    new = torque_digests(REPO, before / "config", HOLD_CASES, tmp_path)
+    assert len(old) == len(HOLD_CASES) and old == new
+    on = torque_digests(REPO, CONFIG_DIR, HOLD_CASES, tmp_path)   # ... and on changes them
+    assert all(a != b for a, b in zip(on, new))
 
 
 # --- §6: a rate the gains cannot hold is refused ----------------------------------------------

@@ -62,7 +62,8 @@ def _state_and_ref():
 
 
 # the options of later issues off: these tests read the step at the measured state with the model's M
-LATER_OFF = {"delay_compensation": False, "model_adaptation_per_s": 0, "hold_feedforward": False}
+LATER_OFF = {"delay_compensation": False, "model_adaptation_per_s": 0, "hold_feedforward": False,
+             "hold_model": False}
 
 
 def _law(name="fsmc", dt=0.001, **gains):

@@ -48,3 +48,27 @@ class HoldAcceleration:
         if last2 is None or last5 is None:
             return a2, a5
         return a2 + HOLD_MIDPOINT * (a2 - last2), a5 + HOLD_MIDPOINT * (a5 - last5)
+
+
+class HoldModel:
+    """M̂ and ĥ fed forward with the sliding laws' `hold_model`: their values at the middle of the period
+    the torque acts, X + 1.5·ΔX from the last two samples, where the law says the step is valid. At 10 ms
+    on a 2.1× lemniscate the pose and speeds change enough over those 15 ms that the sample's M and h
+    left 0.85 mm RMS on the exact model (0.28 with the midpoint's; docs/model.md)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.last: tuple[float, float, float, float, float] | None = None
+
+    def at(self, m11: float, m12: float, m22: float, h2: float, h5: float, valid: bool):
+        """(m11, m12, m22, h2, h5) at the torque's midpoint, or as sampled when not `valid` (an approach:
+        there the change is the clipped torque's own effect, and feeding it forward destabilised 8 ms)."""
+        last, self.last = self.last, (m11, m12, m22, h2, h5)
+        if last is None or not valid:
+            return m11, m12, m22, h2, h5
+        k = HOLD_MIDPOINT
+        l11, l12, l22, lh2, lh5 = last
+        return (m11 + k * (m11 - l11), m12 + k * (m12 - l12), m22 + k * (m22 - l22),
+                h2 + k * (h2 - lh2), h5 + k * (h5 - lh5))

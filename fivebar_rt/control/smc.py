@@ -26,7 +26,7 @@ from ..model import FiveBar
 from .adapt import BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
-from .predict import HoldAcceleration, ahead
+from .predict import HoldAcceleration, HoldModel, ahead
 
 FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this speed
 # Periods above this scale the normalised Ṡ by (dt/knee)²: with c = 2 the rate input limit-cycled at 10 ms
@@ -71,6 +71,7 @@ class SlidingGains:
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
+    hold_model: bool = False              # and M̂, ĥ at that period's middle, near the path (control/predict.py)
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
@@ -123,6 +124,7 @@ class _SlidingBase:
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
+        self.hold_model = HoldModel() if gains.hold_model else None
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.learn_band = gains.model_learn_error_rad
@@ -148,6 +150,8 @@ class _SlidingBase:
             self.estimate.reset()
         if self.hold is not None:
             self.hold.reset()
+        if self.hold_model is not None:
+            self.hold_model.reset()
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
@@ -276,6 +280,10 @@ class _SlidingBase:
             p2, p5 = p2 + self.disturbance2, p5 + self.disturbance5
         if self.predict:
             self.extra2, self.extra5 = p2, p5   # the modelled torques beyond M·q̈ + h, for the next prediction
+        if self.hold_model is not None:   # where the estimate learns: near the path, no clipped torque acting
+            eb = self.learn_band
+            m11, m12, m22, h2, h5 = self.hold_model.at(m11, m12, m22, h2, h5,
+                                                       not self.clipped and -eb < e2 < eb and -eb < e5 < eb)
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5

@@ -29,6 +29,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
+  reference_preview: true        # the two above read the planned reference ahead: 5 mm corner at 10 ms 0.58 → 0.33 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
@@ -53,4 +54,5 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
+  reference_preview: true        # the two above read the planned reference ahead: 5 mm corner at 10 ms 0.58 → 0.33 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

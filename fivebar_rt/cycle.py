@@ -32,6 +32,10 @@ class ControlStep:
         self.observer5 = VelocityObserver(dt, velocity_bandwidth_hz)
         self.assembly = AssemblyTracker(robot.geometry, robot.assembly)
         self.state, self.ref, self.out = JointState(), JointReference(), ControlOutput()
+        self.dt = dt
+        # a law with `reference_preview` also reads the plan one and two periods on (two more lookups a cycle)
+        self._preview = controller.reference_ahead if getattr(controller, "reference_preview", False) else None
+        self.next_ref, self.after_ref = JointReference(), JointReference()
         self.x = self.y = 0.0
         self.saturated = 0
         self.finite = True     # False: this cycle's inputs or torque held a NaN or ±inf (no torque to send)
@@ -60,6 +64,9 @@ class ControlStep:
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
         ref = self._reference(t, self.ref)
+        if self._preview is not None:
+            dt = self.dt
+            self._preview(self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref))
         # x·0 is 0 for every finite x and NaN for NaN and ±inf: one product tests every input. A NaN
         # would pass the filters and the law unnoticed (every comparison with it is False) and stay
         # in their state, so neither sees it.

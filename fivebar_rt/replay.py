@@ -478,6 +478,9 @@ class _LoggedTorques:
         self.inner = inner
         self.name = getattr(inner, "name", "")
         self.update, self.reset = inner.update, inner.reset
+        self.reference_preview = getattr(inner, "reference_preview", False)
+        if self.reference_preview:
+            self.reference_ahead = inner.reference_ahead
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         pass

@@ -18,6 +18,7 @@ from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
 from fivebar_rt.control.build import CONTROLLER_NAMES, build_controller, load_controllers
 from fivebar_rt.control.predict import HoldAcceleration, HoldModel, ahead
+from fivebar_rt.cycle import ControlStep
 from fivebar_rt.daemon_config import load_daemon_config
 from fivebar_rt.model import FiveBar, load_robot_config
 from fivebar_rt.replay import tracking_metrics
@@ -199,7 +200,8 @@ def test_hold_model_on_the_exact_model_cuts_the_10_ms_lemniscate_error(law):
     """The model known exactly (the daemon's nominal plant, no tool, no friction): what is left at 10 ms
     is sampling. Off: 0.85 mm RMS over the second half (FSMC), on: 0.28."""
     scenario = load_scenario(LEMNISCATE_10MS)
-    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"hold_model": on}}),
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"hold_model": on,
+                                                                                   "reference_preview": False}}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_rms_mm < 0.5 * runs[False].converged_rms_mm, runs
     assert runs[True].converged_max_mm < 1.0 < runs[False].converged_max_mm, runs
@@ -213,6 +215,55 @@ HOLD_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payl
 def test_hold_model_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
     """The old tree's shipped gains (which have no hold_model: off) in both trees."""
     before = code_as_of(BEFORE_HOLD_MODEL, tmp_path, "the code before hold_model")
+    old = torque_digests(before, before / "config", HOLD_CASES, tmp_path)
+    new = torque_digests(REPO, before / "config", HOLD_CASES, tmp_path)
+    assert len(old) == len(HOLD_CASES) and old == new
+    on = torque_digests(REPO, CONFIG_DIR, HOLD_CASES, tmp_path)   # ... and on changes them
+    assert all(a != b for a, b in zip(on, new))
+
+
+CORNER_10MS = ("path=rectangle,x=151mm,y=391mm,size=29mm,aspect=0.85,angle=30deg,corner=5mm,turn=cw,start=fig6,"
+               "dir=195deg,dt=10ms,speed=2.1x,mass=1.4x,inertia=0.85x,coulomb=0.15Nm,viscous=0.004Nms")
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_reference_preview_gives_the_law_the_planned_reference_one_and_two_periods_on(law):
+    """The control step looks the plan up at t + dt and t + 2·dt for a law with `reference_preview`
+    (and not for one without: it would be two lookups a cycle for nothing)."""
+    robot = FiveBar(ROBOT.robot)
+    dt = 0.01
+    trajectory = joint_trajectory(robot, TaskPath(load_scenario(CORNER_10MS).path), dt)
+    step = ControlStep(robot, build_controller(law, robot, SHIPPED, dt), trajectory, dt,
+                       SHIPPED.estimator.velocity_bandwidth_hz, ROBOT.motors.torque_limit_nm)
+    names = JointReference.__slots__
+    for k in (0, 1, 57, 233):
+        ref = trajectory.reference(k * dt, JointReference())
+        step.compute(k * dt, ref.th2, ref.th5)
+        assert step.controller.planned is None   # given, and used this cycle
+        for ahead_k, got in ((k + 1, step.next_ref), (k + 2, step.after_ref)):
+            want = trajectory.reference(ahead_k * dt, JointReference())
+            assert [getattr(got, n) for n in names] == [getattr(want, n) for n in names]
+    off = build_controller(law, robot, predictor(SHIPPED, True, **{law: {"reference_preview": False}}), dt)
+    assert ControlStep(robot, off, trajectory, dt, 40.0, 3.8)._preview is None
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_reference_preview_cuts_the_5_mm_corner_error_at_10_ms(law):
+    """At 2.1× a 5 mm corner takes a few 10 ms periods: a + 1.5·Δa and the Taylor step miss the plan
+    there, the plan itself does not. FSMC 0.58 → 0.33 mm RMS over the second half, SMC 0.60 → 0.36."""
+    scenario = load_scenario(CORNER_10MS)
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"reference_preview": on}}),
+                                          scenario, law).data) for on in (False, True)}
+    assert runs[True].converged_rms_mm < 0.75 * runs[False].converged_rms_mm, runs
+    assert runs[True].converged_rms_mm < 0.5, runs
+
+
+BEFORE_PREVIEW = "4189f62"   # main before reference_preview
+
+
+def test_reference_preview_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
+    """The old tree's shipped gains (which have no reference_preview: off) in both trees."""
+    before = code_as_of(BEFORE_PREVIEW, tmp_path, "the code before reference_preview")
     old = torque_digests(before, before / "config", HOLD_CASES, tmp_path)
     new = torque_digests(REPO, before / "config", HOLD_CASES, tmp_path)
     assert len(old) == len(HOLD_CASES) and old == new

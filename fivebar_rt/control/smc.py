@@ -72,6 +72,9 @@ class SlidingGains:
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
     hold_model: bool = False              # and M̂, ĥ at that period's middle, near the path (control/predict.py)
+    # the two above's reference one period on and mean acceleration over the torque's period read from the
+    # planned trajectory (the control step passes it: `reference_ahead`) instead of extrapolated from the sample
+    reference_preview: bool = False
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
@@ -125,6 +128,8 @@ class _SlidingBase:
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
+        self.reference_preview = gains.reference_preview
+        self.planned: tuple[JointReference, JointReference] | None = None
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
         self.learn_band = gains.model_learn_error_rad
@@ -167,12 +172,20 @@ class _SlidingBase:
         elif self.clipped:
             self.clipped -= 1
 
+    def reference_ahead(self, next_ref: JointReference, after_ref: JointReference) -> None:
+        """The planned reference one and two periods after this cycle's sample (with `reference_preview`;
+        a cycle without it, e.g. `update` called on its own, extrapolates as with the option off)."""
+        self.planned = (next_ref, after_ref)
+
     def _surface(self, state: JointState, ref: JointReference, out: ControlOutput):
         """s, ṡ and T̂ (with the estimates' torques) into `out`; one function, as the step's budget
         is a few µs and every call and attribute lookup in it shows."""
         lam, speed = self.lam, self.speed
         w2, w5 = state.w2, state.w5
         estimate = self.estimate
+        planned = self.planned   # this cycle's look-ahead, if the control step gave one
+        if planned is not None:
+            self.planned = None
         if estimate is None:
             m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
         else:
@@ -182,6 +195,9 @@ class _SlidingBase:
             mw2, mw5 = w2, w5   # the disturbance observer works on the measured speeds
             th2, th5, w2, w5, rth2, rth5, rw2, rw5 = ahead(self.dt, state, ref, self.flight2 - self.extra2,
                                                            self.flight5 - self.extra5, m11, m12, m22, h2, h5)
+            if planned is not None:   # the plan's own, not its Taylor step
+                one = planned[0]
+                rth2, rth5, rw2, rw5 = one.th2, one.th5, one.w2, one.w5
             ed2, ed5 = w2 - rw2, w5 - rw5
             e2, e5 = th2 - rth2, th5 - rth5
         else:
@@ -222,6 +238,9 @@ class _SlidingBase:
         a2, a5 = ref.a2, ref.a5
         if self.hold is not None:
             a2, a5 = self.hold.at(a2, a5)
+            if planned is not None:   # the plan's mean acceleration over the period the torque acts
+                (one, two), dt = planned, self.dt
+                a2, a5 = (two.w2 - one.w2) / dt, (two.w5 - one.w5) / dt
         v2, v5 = a2 - lam2 * ed2, a5 - lam5 * ed5
         p2 = p5 = 0.0
         if self.adaptive:

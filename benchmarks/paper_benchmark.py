@@ -293,8 +293,8 @@ def write_doc(results, controllers, table, checks, speeds, wall, where, load):
         "5 ms), so Ṡ stayed at 3000 rad/s² and |ṡ/Ṡ| under 1 % of its range: in effect the rule table's ṡ = 0 "
         "row. Since, `sdot_rate_scale` c normalises ṡ per axis by the reaching rate c·k_f/M_ii(q) (docs/fuzzy.md). "
         "With the estimate learning on the residual torque (`model_residual_hz`, docs/model.md), S = 2.5 and c = 4: "
-        "with ṡ removed the worst approach here is 0.590 s instead of 0.394, the worst RMS 0.289 mm instead of "
-        "0.271; the price is the torque variation (FSMC/SMC median 1.28 above).",
+        "with ṡ removed the worst approach here is 0.590 s instead of 0.395, the worst RMS 0.238 mm instead of "
+        "0.217 (with `hold_model` and `reference_preview`); the price is the torque variation (FSMC/SMC median 1.28 above).",
         "- Payload up to 2 kg (issue 12 §3): the bound is 2.5 kg, and the payload estimate takes a normalised "
         "gradient step γ·dt·sᵀY/(1 + |Y|²/Y₀²) (γ = 150, Y₀ = 1 N·m/kg: the plain γ = 50's rate on the 2× paths, "
         "3× it on slow ones) and learns only on the path (docs/model.md).",

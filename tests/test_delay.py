@@ -207,21 +207,6 @@ def test_hold_model_on_the_exact_model_cuts_the_10_ms_lemniscate_error(law):
     assert runs[True].converged_max_mm < 1.0 < runs[False].converged_max_mm, runs
 
 
-BEFORE_HOLD_MODEL = "5dc05ac"   # main before hold_model
-HOLD_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
-              ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
-
-
-def test_hold_model_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
-    """The old tree's shipped gains (which have no hold_model: off) in both trees."""
-    before = code_as_of(BEFORE_HOLD_MODEL, tmp_path, "the code before hold_model")
-    old = torque_digests(before, before / "config", HOLD_CASES, tmp_path)
-    new = torque_digests(REPO, before / "config", HOLD_CASES, tmp_path)
-    assert len(old) == len(HOLD_CASES) and old == new
-    on = torque_digests(REPO, CONFIG_DIR, HOLD_CASES, tmp_path)   # ... and on changes them
-    assert all(a != b for a, b in zip(on, new))
-
-
 CORNER_10MS = ("path=rectangle,x=151mm,y=391mm,size=29mm,aspect=0.85,angle=30deg,corner=5mm,turn=cw,start=fig6,"
                "dir=195deg,dt=10ms,speed=2.1x,mass=1.4x,inertia=0.85x,coulomb=0.15Nm,viscous=0.004Nms")
 
@@ -258,16 +243,18 @@ def test_reference_preview_cuts_the_5_mm_corner_error_at_10_ms(law):
     assert runs[True].converged_rms_mm < 0.5, runs
 
 
-BEFORE_PREVIEW = "4189f62"   # main before reference_preview
+SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
+                 ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
 
 
-def test_reference_preview_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
-    """The old tree's shipped gains (which have no reference_preview: off) in both trees."""
-    before = code_as_of(BEFORE_PREVIEW, tmp_path, "the code before reference_preview")
-    old = torque_digests(before, before / "config", HOLD_CASES, tmp_path)
-    new = torque_digests(REPO, before / "config", HOLD_CASES, tmp_path)
-    assert len(old) == len(HOLD_CASES) and old == new
-    on = torque_digests(REPO, CONFIG_DIR, HOLD_CASES, tmp_path)   # ... and on changes them
+@pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview")])
+def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
+    """The old tree's shipped gains (which do not have the option: off) in both trees."""
+    tree = code_as_of(before, tmp_path, f"the code before {option}")
+    old = torque_digests(tree, tree / "config", SHIPPED_CASES, tmp_path)
+    new = torque_digests(REPO, tree / "config", SHIPPED_CASES, tmp_path)
+    assert len(old) == len(SHIPPED_CASES) and old == new
+    on = torque_digests(REPO, CONFIG_DIR, SHIPPED_CASES, tmp_path)   # ... and the shipped gains change them
     assert all(a != b for a, b in zip(on, new))
 
 

@@ -72,7 +72,7 @@ class SlidingGains:
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
     hold_model: bool = False              # and M̂, ĥ at that period's middle, near the path (control/predict.py)
-    # the two above's reference one period on and mean acceleration over the torque's period read from the
+    # delay_compensation's reference one period on and hold_feedforward's mean acceleration read from the
     # planned trajectory (the control step passes it: `reference_ahead`) instead of extrapolated from the sample
     reference_preview: bool = False
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)

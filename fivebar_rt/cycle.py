@@ -23,6 +23,10 @@ from .trajectory import JointTrajectory
 SATURATED_2, SATURATED_5 = 1, 2
 
 
+def _sum(r: JointReference) -> float:
+    return r.th2 + r.th5 + r.w2 + r.w5 + r.a2 + r.a5 + r.x + r.y + r.payload2 + r.payload5
+
+
 class ControlStep:
     def __init__(self, robot: FiveBar, controller, trajectory: JointTrajectory, dt: float,
                  velocity_bandwidth_hz: float, torque_limit_nm: float):
@@ -36,6 +40,7 @@ class ControlStep:
         # a law with `reference_preview` also reads the plan one and two periods on (two more lookups a cycle)
         self._preview = controller.reference_ahead if getattr(controller, "reference_preview", False) else None
         self.next_ref, self.after_ref = JointReference(), JointReference()
+        self.nonfinite_reference = self.ref   # the reference a not-finite cycle read a NaN or ±inf in
         self.x = self.y = 0.0
         self.saturated = 0
         self.finite = True     # False: this cycle's inputs or torque held a NaN or ±inf (no torque to send)
@@ -64,15 +69,20 @@ class ControlStep:
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
         ref = self._reference(t, self.ref)
-        if self._preview is not None:
-            dt = self.dt
-            self._preview(self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref))
         # x·0 is 0 for every finite x and NaN for NaN and ±inf: one product tests every input. A NaN
         # would pass the filters and the law unnoticed (every comparison with it is False) and stay
         # in their state, so neither sees it.
         if (th2 + th5 + ref.th2 + ref.th5 + ref.w2 + ref.w5 + ref.a2 + ref.a5 + ref.x + ref.y
                 + ref.payload2 + ref.payload5) * 0.0 != 0.0:
+            self.nonfinite_reference = ref
             return self._not_finite(math.nan, math.nan)
+        if self._preview is not None:   # the plan ahead is read too: a NaN there stops this cycle
+            dt = self.dt
+            for ahead in (self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref)):
+                if _sum(ahead) * 0.0 != 0.0:
+                    self.nonfinite_reference = ahead
+                    return self._not_finite(math.nan, math.nan)
+            self._preview(self.next_ref, self.after_ref)
         state = self.state
         state.th2, state.th5 = th2, th5
         state.w2 = self._observe2(th2, ref.a2)

@@ -193,7 +193,7 @@ class Daemon:
                 fault = self.guard.check(hardware.health(), th2, th5, self.step.state.links, ref.x, ref.y,
                                          tau2, tau5, self.slow_streak)   # limits, watchdogs
             else:                                                  # NaN/±inf: a fault, never a clamped torque
-                fault = self.guard.check_finite(th2, th5, ref, tau2, tau5)
+                fault = self.guard.check_finite(th2, th5, self.step.nonfinite_reference, tau2, tau5)
             if fault is not None:
                 self._on_fault(fault)
                 tau2 = tau5 = 0.0

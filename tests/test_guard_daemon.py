@@ -183,7 +183,9 @@ def test_a_nan_reference_stops_with_bad_reference_and_the_drives_never_see_a_tor
     assert outcome.fault is Fault.BAD_REFERENCE, outcome.reason
     assert outcome.exit_code == FaultClass.TRAJECTORY == 4
     assert f"reference {field} = nan" in outcome.reason
-    assert 0.3 - 1e-9 <= tracked_s(summary) <= 0.3 + 0.002   # stopped at the first NaN cycle
+    # stopped at the first cycle that reads the NaN: the shipped law's plan looks two periods ahead
+    first = 0.3 - 2.0 / CONFIG.loop.rate_hz
+    assert first - 1e-9 <= tracked_s(summary) <= first + 0.002
     assert_no_torque_from(wire, tracks[0].at_sync)
 
 

@@ -78,11 +78,13 @@ class ControlStep:
             return self._not_finite(math.nan, math.nan)
         if self._preview is not None:   # the plan ahead is read too: a NaN there stops this cycle
             dt = self.dt
-            for ahead in (self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref)):
-                if _sum(ahead) * 0.0 != 0.0:
-                    self.nonfinite_reference = ahead
-                    return self._not_finite(math.nan, math.nan)
-            self._preview(self.next_ref, self.after_ref)
+            one, two = self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref)
+            if (one.th2 + one.th5 + one.w2 + one.w5 + one.a2 + one.a5 + one.x + one.y + one.payload2 + one.payload5
+                    + two.th2 + two.th5 + two.w2 + two.w5 + two.a2 + two.a5 + two.x + two.y + two.payload2
+                    + two.payload5) * 0.0 != 0.0:
+                self.nonfinite_reference = one if _sum(one) * 0.0 != 0.0 else two
+                return self._not_finite(math.nan, math.nan)
+            self._preview(one, two)
         state = self.state
         state.th2, state.th5 = th2, th5
         state.w2 = self._observe2(th2, ref.a2)

@@ -74,7 +74,6 @@ class ControlStep:
         # in their state, so neither sees it.
         if (th2 + th5 + ref.th2 + ref.th5 + ref.w2 + ref.w5 + ref.a2 + ref.a5 + ref.x + ref.y
                 + ref.payload2 + ref.payload5) * 0.0 != 0.0:
-            self.nonfinite_reference = ref
             return self._not_finite(math.nan, math.nan)
         if self._preview is not None:   # the plan ahead is read too: a NaN there stops this cycle
             dt = self.dt
@@ -82,8 +81,7 @@ class ControlStep:
             if (one.th2 + one.th5 + one.w2 + one.w5 + one.a2 + one.a5 + one.x + one.y + one.payload2 + one.payload5
                     + two.th2 + two.th5 + two.w2 + two.w5 + two.a2 + two.a5 + two.x + two.y + two.payload2
                     + two.payload5) * 0.0 != 0.0:
-                self.nonfinite_reference = one if _sum(one) * 0.0 != 0.0 else two
-                return self._not_finite(math.nan, math.nan)
+                return self._not_finite(math.nan, math.nan, one if _sum(one) * 0.0 != 0.0 else two)
             self._preview(one, two)
         state = self.state
         state.th2, state.th5 = th2, th5
@@ -109,9 +107,11 @@ class ControlStep:
         self._applied(tau2, tau5)
         return out
 
-    def _not_finite(self, tau2: float, tau5: float):
+    def _not_finite(self, tau2: float, tau5: float, reference: JointReference | None = None):
         """No clamp turns a NaN or ±inf into a torque: `out` carries the law's values as they are
-        (NaN when the law was not run), nothing is reported as applied to the law."""
+        (NaN when the law was not run), nothing is reported as applied to the law. `reference`: the
+        plan read ahead that held the NaN, for the guard to name (otherwise this cycle's sample's)."""
+        self.nonfinite_reference = self.ref if reference is None else reference
         out = self.out
         out.tau2, out.tau5 = tau2, tau5
         self.saturated = 0

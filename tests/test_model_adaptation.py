@@ -6,6 +6,7 @@ the plants of the extended matrix, and the closed loop against the same law with
 """
 import dataclasses
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -174,3 +175,102 @@ def test_residual_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_pa
     # ... and the residual does change them: the comparison can fail
     on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)
     assert on[0] != new[0] and on[1] != new[1]
+
+
+# --- the metric (model_metric_window_s): the step along a least-squares covariance ----------------------
+def _regressor_rows(robot, th2, th5, w2, w5, a2, a5):
+    return regressor(robot.geometry, robot.assembly, [th2], [th5], [w2], [w5], [a2], [a5],
+                     robot.params.gravity_mps2)[0][:, :5]
+
+
+def _metric(estimate) -> np.ndarray:
+    P = np.zeros((5, 5))
+    P[np.triu_indices(5)] = estimate.metric
+    return P + np.triu(P, 1).T
+
+
+@pytest.mark.parametrize("robot", [ROBOT, GRAVITY_ROBOT], ids=["horizontal", "gravity-and-payload"])
+def test_the_metric_is_the_least_squares_covariance_and_the_step_goes_along_it(robot):
+    """Without forgetting, P after n cycles is (P0⁻¹ + Σ YᵀY/N)⁻¹, N = floor²/(rate·dt), with Y the
+    Lagrangian regressor (numpy, derived separately) at each cycle's pose and reference motion; each step is
+    the fixed-scale step with σ² replaced by c·P, c = 5/tr(P0⁻¹P)."""
+    rate, floor, slope, dt = 10.0, 0.3, 1.6, 0.004
+    estimate = BaseParameterEstimate(robot, rate, floor, 2.5, dt, slope, metric_window_s=1e12)   # forgets nothing
+    P0 = np.diag(estimate.scale2)
+    information = np.linalg.inv(P0)
+    rng = np.random.default_rng(7)
+    for k in range(60):
+        x, y = 0.15 + 0.04 * math.sin(0.3 * k), 0.36 + 0.03 * math.cos(0.2 * k)
+        th2, th5, ls = _pose(robot, x, y)
+        w2, w5, a2, a5 = (float(v) for v in rng.normal(size=4) * (2.0, 2.0, 30.0, 30.0))
+        s = rng.normal(size=2) * 1e-4
+        P, before = _metric(estimate), np.array(estimate.beta)
+        Y = _regressor_rows(robot, th2, th5, w2, w5, a2, a5)
+        estimate.model(ls, 0.0, 0.0)
+        estimate.learn(w2, w5, a2, a5, *s)
+        c = 5.0 / np.trace(np.linalg.solve(P0, P))
+        want = -rate * dt * slope * c * (P @ Y.T @ s) / (floor ** 2 + c * np.trace(Y @ P @ Y.T))
+        assert np.allclose(np.array(estimate.beta) - before, want, rtol=1e-8, atol=1e-16)
+        information += Y.T @ Y / (floor ** 2 / (rate * dt))
+    want = np.linalg.inv(information)
+    assert np.allclose(_metric(estimate), want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
+    # the path told the parameters apart: P is no longer the prior's shape
+    whitened = np.linalg.eigvalsh(np.linalg.solve(np.sqrt(P0), np.linalg.solve(np.sqrt(P0), want).T))
+    assert whitened.max() / whitened.min() > 10
+
+
+def test_the_metric_stays_between_zero_and_its_prior_at_10_ms():
+    """Forgetting towards P0 keeps P ≤ P0 (whitened eigenvalues in (0, 1]) on a path that excites one
+    direction only, for as long as it runs: no wind-up."""
+    estimate = BaseParameterEstimate(ROBOT, 10.0, 0.3, 2.5, 0.01, 1.6, metric_window_s=1.0)
+    root = np.sqrt(np.diag(estimate.scale2))
+    estimate.model(_pose(ROBOT)[2], 0.0, 0.0)
+    for k in range(3000):
+        estimate.learn(0.0, 0.0, 30.0 * math.sin(0.05 * k), 0.0, 1e-6, 0.0)   # motor 2 accelerating alone
+        if k % 500 == 499:
+            whitened = np.linalg.eigvalsh(np.linalg.solve(root, np.linalg.solve(root, _metric(estimate)).T))
+            assert 0.0 < whitened.min() and whitened.max() <= 1.0 + 1e-12
+    assert whitened.min() < 0.1   # and the excited direction did shrink
+
+
+LINKS_AT_10_MS = "path=lemniscate,x=170mm,y=345mm,size=45mm,dt=10ms,speed=2x,payload=0.3kg,mass=1.3x,inertia=1.3x,coulomb=0.1Nm"
+
+
+def test_the_metric_learns_the_heavier_links_at_10_ms(monkeypatch):
+    """Links ×1.3 and a light tool at 10 ms, where the error is what the model does not know: with the metric
+    the estimate ends at most 0.6× as far from the plant's β (in units of σ) and the error over the second
+    half is lower."""
+    original, traces, metrics = BaseParameterEstimate.model, {}, {}
+    for window in (0.0, 1.0):
+        trace = traces[window] = []
+
+        def model(self, ls, w2, w5, trace=trace):
+            trace.append(list(self.beta))
+            return original(self, ls, w2, w5)
+        monkeypatch.setattr(BaseParameterEstimate, "model", model)
+        metrics[window] = _run("fsmc", LINKS_AT_10_MS, model_metric_window_s=window)
+    plant = load_scenario(LINKS_AT_10_MS).plant
+    truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[:5]
+    sigma = np.sqrt(BaseParameterEstimate(ROBOT, 10.0, 0.3, SHIPPED.fsmc.payload_max_kg, 0.01, 1.6).scale2)
+    off, on = (np.linalg.norm((np.array(traces[w][-1]) - truth) / sigma) for w in (0.0, 1.0))
+    assert on < 0.6 * off
+    assert metrics[1.0].converged_rms_mm < 0.9 * metrics[0.0].converged_rms_mm
+
+
+def test_the_metric_window_is_a_config_key_with_a_range():
+    with pytest.raises(ConfigError, match="model_metric_window_s"):
+        with_overrides(SHIPPED, "smc", {"model_metric_window_s": "-1"})
+
+
+BEFORE_METRIC = "0d67a37"   # main before model_metric_window_s
+
+
+def test_metric_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
+    """The old tree's shipped gains (no metric: off) in both trees; the shipped gains change them."""
+    before = code_as_of(BEFORE_METRIC, tmp_path, "the code before model_metric_window_s")
+    repo = CONFIG_DIR.parent
+    old = torque_digests(before, before / "config", CASES, tmp_path)
+    new = torque_digests(repo, before / "config", CASES, tmp_path)
+    assert len(old) == 3 and old == new
+    on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)
+    assert all(a != b for a, b in zip(on, new))

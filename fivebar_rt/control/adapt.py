@@ -13,6 +13,10 @@ Each parameter steps in its own scale σⱼ (half the width of its bounds), so t
 link inertias, 2 kg and 0.01 kg·m², learn in the same time.
 The bounds are what masses and inertias from `MASS_RANGE` of the model's, with a payload from 0 to
 payload_max_kg, can give: M̂ stays a physical robot's.
+
+With a metric window (the laws' `model_metric_window_s` > 0) the step is taken along P instead of the fixed
+σⱼ²: P is the covariance of a least-squares estimate of β over the last window of the path, P0 = diag(σⱼ²) its
+prior, so parameters the path excites together are told apart (docs/model.md, "Metric").
 """
 from __future__ import annotations
 
@@ -49,7 +53,7 @@ class BaseParameterEstimate:
     """β̂ and the model it gives; `model` then `learn` once per cycle, in that order."""
 
     def __init__(self, robot: FiveBar, rate_per_s: float, floor_nm: float, payload_max_kg: float, dt: float,
-                 slope_nm_per_radps: float):
+                 slope_nm_per_radps: float, metric_window_s: float = 0.0):
         p = robot.params
         _, l2, l3, l4, l5 = robot.geometry
         self.lengths = (l2, l3, l4, l5)
@@ -60,8 +64,15 @@ class BaseParameterEstimate:
         self.scale2 = tuple((0.5 * (h - lo)) ** 2 for lo, h in zip(self.low, self.high))
         # s ≈ −(torque the model misses)/slope near s = 0: the step takes the fraction rate·dt of it
         # (at most MAX_STEP_FRACTION; docs/model.md)
-        self.step = min(rate_per_s * dt, MAX_STEP_FRACTION) * slope_nm_per_radps
+        fraction = min(rate_per_s * dt, MAX_STEP_FRACTION)
+        self.step = fraction * slope_nm_per_radps
         self.floor2 = floor_nm * floor_nm
+        # The metric forgets its prior at dt/window a cycle and takes in each cycle's regressor as a measurement
+        # of noise floor²/fraction: its information then grows as fast as the step removes the missing torque
+        # (at floor², in 1/fraction times fewer cycles, it swamped the direction the path excites first).
+        self.metric_mix = dt / metric_window_s if metric_window_s else 0.0
+        self.metric_noise2 = self.floor2 / fraction
+        self.inv_scale2 = tuple(1.0 / q for q in self.scale2)
         (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0
         if self.gx or self.gy:
             self.gamma2, self.gamma5 = (float(b) for b in base_parameters(p)[5:7])
@@ -70,6 +81,9 @@ class BaseParameterEstimate:
     def reset(self) -> None:
         self.beta = list(self.nominal)
         self.pose = (0.0,) * 17
+        if self.metric_mix:   # P's upper triangle, row by row: p11 p12 p13 p14 p15 p22 … p55
+            q1, q2, q3, q4, q5 = self.scale2
+            self.metric = [q1, 0.0, 0.0, 0.0, 0.0, q2, 0.0, 0.0, 0.0, q3, 0.0, 0.0, q4, 0.0, q5]
 
     def model(self, ls, w2: float, w5: float) -> tuple[float, float, float, float, float]:
         """(m11, m12, m22, h2, h5) of the estimated robot at this link state and speed."""
@@ -120,6 +134,9 @@ class BaseParameterEstimate:
         px = -l2 * sin2 * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
         py = l2 * c2 * a2 - u2 * sin2 + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
         y52, y55 = j11 * px + j21 * py, j12 * px + j22 * py
+        if self.metric_mix:
+            self._metric_step(a2, acc3 * d32, acc4 * d42, y52, a5, acc3 * d35, acc4 * d45, y55, s2, s5)
+            return
         q1, q2, q3, q4, q5 = self.scale2
         step = self.step / (self.floor2 + q1 * a2 * a2 + q2 * a5 * a5 + q3 * acc3 * acc3 * (d32 * d32 + d35 * d35)
                             + q4 * acc4 * acc4 * (d42 * d42 + d45 * d45) + q5 * (y52 * y52 + y55 * y55))
@@ -134,3 +151,58 @@ class BaseParameterEstimate:
         self.beta = [lo1 if b1 < lo1 else (hi1 if b1 > hi1 else b1), lo2 if b2 < lo2 else (hi2 if b2 > hi2 else b2),
                      lo3 if b3 < lo3 else (hi3 if b3 > hi3 else b3), lo4 if b4 < lo4 else (hi4 if b4 > hi4 else b4),
                      lo5 if b5 < lo5 else (hi5 if b5 > hi5 else b5)]
+
+    def _metric_step(self, x1, x3, x4, x5, z2, z3, z4, z5, s2, s5) -> None:
+        """`learn`'s step along the metric P, then P's update by this cycle's regressor Y (rows x = motor 2's,
+        z = motor 5's; x₂ = z₁ = 0). The step is the fixed-scale step with σⱼ² replaced by c·P, c = 5/tr(P0⁻¹P)
+        (P's mean eigenvalue in the prior's units held at 1: only its shape changes the step, the fraction of
+        the missing torque a step removes stays the rate's). P ← (1 − m)·(P − PYᵀ(N + YPYᵀ)⁻¹YP) + m·P0, a
+        least-squares update with the measurement noise N = floor²/fraction that forgets towards the prior at
+        m = dt/window. Written out, as `learn` is: 5×5 numpy products cost 5–10× this in the step's budget."""
+        p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34, p35, p44, p45, p55 = self.metric
+        u1 = p11 * x1 + p13 * x3 + p14 * x4 + p15 * x5   # u = P·x, v = P·z
+        u2 = p12 * x1 + p23 * x3 + p24 * x4 + p25 * x5
+        u3 = p13 * x1 + p33 * x3 + p34 * x4 + p35 * x5
+        u4 = p14 * x1 + p34 * x3 + p44 * x4 + p45 * x5
+        u5 = p15 * x1 + p35 * x3 + p45 * x4 + p55 * x5
+        v1 = p12 * z2 + p13 * z3 + p14 * z4 + p15 * z5
+        v2 = p22 * z2 + p23 * z3 + p24 * z4 + p25 * z5
+        v3 = p23 * z2 + p33 * z3 + p34 * z4 + p35 * z5
+        v4 = p24 * z2 + p34 * z3 + p44 * z4 + p45 * z5
+        v5 = p25 * z2 + p35 * z3 + p45 * z4 + p55 * z5
+        sxx = x1 * u1 + x3 * u3 + x4 * u4 + x5 * u5   # Y·P·Yᵀ
+        sxz = z2 * u2 + z3 * u3 + z4 * u4 + z5 * u5
+        szz = z2 * v2 + z3 * v3 + z4 * v4 + z5 * v5
+        r1, r2, r3, r4, r5 = self.inv_scale2
+        c = 5.0 / (p11 * r1 + p22 * r2 + p33 * r3 + p44 * r4 + p55 * r5)
+        step = self.step * c / (self.floor2 + c * (sxx + szz))
+        b1, b2, b3, b4, b5 = self.beta
+        b1 -= step * (u1 * s2 + v1 * s5)
+        b2 -= step * (u2 * s2 + v2 * s5)
+        b3 -= step * (u3 * s2 + v3 * s5)
+        b4 -= step * (u4 * s2 + v4 * s5)
+        b5 -= step * (u5 * s2 + v5 * s5)
+        lo1, lo2, lo3, lo4, lo5, hi1, hi2, hi3, hi4, hi5 = self.bounds
+        self.beta = [lo1 if b1 < lo1 else (hi1 if b1 > hi1 else b1), lo2 if b2 < lo2 else (hi2 if b2 > hi2 else b2),
+                     lo3 if b3 < lo3 else (hi3 if b3 > hi3 else b3), lo4 if b4 < lo4 else (hi4 if b4 > hi4 else b4),
+                     lo5 if b5 < lo5 else (hi5 if b5 > hi5 else b5)]
+        noise = self.metric_noise2
+        sxx, szz = sxx + noise, szz + noise
+        det = sxx * szz - sxz * sxz
+        a00, a01, a11 = szz / det, -sxz / det, sxx / det   # (N + YPYᵀ)⁻¹
+        g1, g2, g3, g4, g5 = a00 * u1 + a01 * v1, a00 * u2 + a01 * v2, a00 * u3 + a01 * v3, a00 * u4 + a01 * v4, \
+            a00 * u5 + a01 * v5
+        h1, h2, h3, h4, h5 = a01 * u1 + a11 * v1, a01 * u2 + a11 * v2, a01 * u3 + a11 * v3, a01 * u4 + a11 * v4, \
+            a01 * u5 + a11 * v5
+        mix = self.metric_mix
+        keep = 1.0 - mix
+        q1, q2, q3, q4, q5 = self.scale2
+        self.metric = [
+            keep * (p11 - u1 * g1 - v1 * h1) + mix * q1, keep * (p12 - u1 * g2 - v1 * h2),
+            keep * (p13 - u1 * g3 - v1 * h3), keep * (p14 - u1 * g4 - v1 * h4), keep * (p15 - u1 * g5 - v1 * h5),
+            keep * (p22 - u2 * g2 - v2 * h2) + mix * q2, keep * (p23 - u2 * g3 - v2 * h3),
+            keep * (p24 - u2 * g4 - v2 * h4), keep * (p25 - u2 * g5 - v2 * h5),
+            keep * (p33 - u3 * g3 - v3 * h3) + mix * q3, keep * (p34 - u3 * g4 - v3 * h4),
+            keep * (p35 - u3 * g5 - v3 * h5),
+            keep * (p44 - u4 * g4 - v4 * h4) + mix * q4, keep * (p45 - u4 * g5 - v4 * h5),
+            keep * (p55 - u5 * g5 - v5 * h5) + mix * q5]

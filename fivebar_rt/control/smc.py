@@ -67,6 +67,9 @@ class SlidingGains:
     # > 0: the estimate learns on the torque the model misses, from s's own dynamics M·ṡ = switch − Δ with
     # ṡ and the switching torque low-passed alike at this cut-off, instead of on slope·s alone (0)
     model_residual_hz: float = checked(0.0, _CUTOFF0, "a cut-off frequency (0 = off)")
+    # > 0: the estimate steps along the covariance of a least-squares fit of β over this much of the path,
+    # not the fixed σ² (control/adapt.py), so what the path excites together is told apart (0 = off)
+    model_metric_window_s: float = checked(0.0, Range(0.0, 100.0, "s"), "a window in seconds (0 = off)")
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
@@ -122,7 +125,8 @@ class _SlidingBase:
         self.payload_inv_norm2 = 1.0 / (norm * norm) if norm else 0.0
         self.payload_on_path = gains.payload_on_path
         self.estimate = (BaseParameterEstimate(robot, gains.model_adaptation_per_s, gains.model_floor_nm,
-                                               gains.payload_max_kg, dt, self.slope_nm_per_radps())
+                                               gains.payload_max_kg, dt, self.slope_nm_per_radps(),
+                                               gains.model_metric_window_s)
                          if gains.model_adaptation_per_s else None)
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         self.predict = gains.delay_compensation

@@ -67,9 +67,9 @@ class BaseParameterEstimate:
         fraction = min(rate_per_s * dt, MAX_STEP_FRACTION)
         self.step = fraction * slope_nm_per_radps
         self.floor2 = floor_nm * floor_nm
-        # The metric forgets its prior at dt/window a cycle and takes in each cycle's regressor as a measurement
-        # of noise floor²/fraction: its information then grows as fast as the step removes the missing torque
-        # (at floor², in 1/fraction times fewer cycles, it swamped the direction the path excites first).
+        # The metric forgets towards its prior at dt/window a cycle and takes in each cycle's regressor as a
+        # measurement of noise floor²/fraction, so its information grows as fast as the step learns (with noise
+        # floor² the direction the path excites first stopped learning within tens of ms: docs/model.md).
         self.metric_mix = dt / metric_window_s if metric_window_s else 0.0
         self.metric_noise2 = self.floor2 / fraction
         self.inv_scale2 = tuple(1.0 / q for q in self.scale2)

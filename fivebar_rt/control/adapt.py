@@ -32,6 +32,8 @@ from ..model.regressor import base_parameters
 MASS_RANGE = (0.5, 2.0)
 #: a step removes at most this fraction of the missing torque a period (r = 20 1/s diverged at 10 ms)
 MAX_STEP_FRACTION = 0.1
+#: the metric takes each cycle's regressor as a measurement of noise this × floor²/fraction (docs/model.md, "Metric")
+METRIC_NOISE_SCALE = 10.0
 _MASS_FIELDS = ("m3_kg", "m4_kg", "jo2_kgm2", "jo5_kgm2", "j3_kgm2", "j4_kgm2")
 
 
@@ -67,11 +69,12 @@ class BaseParameterEstimate:
         fraction = min(rate_per_s * dt, MAX_STEP_FRACTION)
         self.step = fraction * slope_nm_per_radps
         self.floor2 = floor_nm * floor_nm
-        # The metric forgets towards its prior at dt/window a cycle and takes in each cycle's regressor as a
-        # measurement of noise floor²/fraction, so its information grows as fast as the step learns (with noise
-        # floor² the direction the path excites first stopped learning within tens of ms: docs/model.md).
+        # The metric forgets towards its prior at dt/window a cycle; the noise ∝ 1/fraction makes its information
+        # grow in proportion to what the step learns, at any period (with floor² alone the direction the path
+        # excites first stopped learning within tens of ms; with 1 × floor²/fraction what the end of an approach
+        # taught it stayed in P for the window: docs/model.md).
         self.metric_mix = dt / metric_window_s if metric_window_s else 0.0
-        self.metric_noise2 = self.floor2 / fraction
+        self.metric_noise2 = METRIC_NOISE_SCALE * self.floor2 / fraction
         self.inv_scale2 = tuple(1.0 / q for q in self.scale2)
         (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0
         if self.gx or self.gy:
@@ -157,8 +160,9 @@ class BaseParameterEstimate:
         z = motor 5's; x₂ = z₁ = 0). The step is the fixed-scale step with σⱼ² replaced by c·P, c = 5/tr(P0⁻¹P)
         (P's mean eigenvalue in the prior's units held at 1: only its shape changes the step, the fraction of
         the missing torque a step removes stays the rate's). P ← (1 − m)·(P − PYᵀ(N + YPYᵀ)⁻¹YP) + m·P0, a
-        least-squares update with the measurement noise N = floor²/fraction that forgets towards the prior at
-        m = dt/window. Written out, as `learn` is: 5×5 numpy products cost 5–10× this in the step's budget."""
+        least-squares update with the measurement noise N = METRIC_NOISE_SCALE·floor²/fraction that forgets
+        towards the prior at m = dt/window. Written out, as `learn` is: the same in numpy arrays took 14× as long
+        (106 against 7.8 µs a call, one loaded core)."""
         p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34, p35, p44, p45, p55 = self.metric
         u1 = p11 * x1 + p13 * x3 + p14 * x4 + p15 * x5   # u = P·x, v = P·z
         u2 = p12 * x1 + p23 * x3 + p24 * x4 + p25 * x5

@@ -160,21 +160,19 @@ def test_the_residual_cut_off_is_a_config_key_with_a_range():
         with_overrides(SHIPPED, "fsmc", {"model_residual_hz": "-1"})
 
 
-BEFORE_RESIDUAL = "8400b12"   # main before model_residual_hz
-# the old tree's shipped gains in both trees (the base-parameter estimate on, learning on slope·s)
+# the old tree's shipped gains in both trees (they do not have the option: off); the shipped gains change them
 CASES = [("fig5-circle", "smc", {}), ("fig5-circle", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {})]
 
 
-def test_residual_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
-    """The old tree's gains (the base-parameter estimate on, learning on slope·s) in both trees."""
-    before = code_as_of(BEFORE_RESIDUAL, tmp_path, "the code before model_residual_hz")
+@pytest.mark.parametrize("before, option", [("8400b12", "model_residual_hz"), ("0d67a37", "model_metric_window_s")])
+def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
+    tree = code_as_of(before, tmp_path, f"the code before {option}")
     repo = CONFIG_DIR.parent
-    old = torque_digests(before, before / "config", CASES, tmp_path)
-    new = torque_digests(repo, before / "config", CASES, tmp_path)
+    old = torque_digests(tree, tree / "config", CASES, tmp_path)
+    new = torque_digests(repo, tree / "config", CASES, tmp_path)
     assert len(old) == 3 and old == new
-    # ... and the residual does change them: the comparison can fail
-    on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)
-    assert on[0] != new[0] and on[1] != new[1]
+    on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)   # ... so the comparison can fail
+    assert all(a != b for a, b in zip(on, new))
 
 
 # --- the metric (model_metric_window_s): the step along a least-squares covariance ----------------------
@@ -260,17 +258,3 @@ def test_the_metric_learns_the_heavier_links_at_10_ms(monkeypatch):
 def test_the_metric_window_is_a_config_key_with_a_range():
     with pytest.raises(ConfigError, match="model_metric_window_s"):
         with_overrides(SHIPPED, "smc", {"model_metric_window_s": "-1"})
-
-
-BEFORE_METRIC = "0d67a37"   # main before model_metric_window_s
-
-
-def test_metric_off_gives_the_torques_of_the_code_before_it_bit_for_bit(tmp_path):
-    """The old tree's shipped gains (no metric: off) in both trees; the shipped gains change them."""
-    before = code_as_of(BEFORE_METRIC, tmp_path, "the code before model_metric_window_s")
-    repo = CONFIG_DIR.parent
-    old = torque_digests(before, before / "config", CASES, tmp_path)
-    new = torque_digests(repo, before / "config", CASES, tmp_path)
-    assert len(old) == 3 and old == new
-    on = torque_digests(repo, CONFIG_DIR, CASES, tmp_path)
-    assert all(a != b for a, b in zip(on, new))

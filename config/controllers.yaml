@@ -20,7 +20,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   disturbance_observer_hz: 0.0   # off: adds torque noise, and the estimates below do its job
   payload_adaptation: 0.0        # off: the base-parameter estimate below learns the payload with the rest
   payload_max_kg: 2.5            # heaviest tool assumed: 2 kg with margin; bounds the mass at P below
-  model_adaptation_per_s: 20.0   # adaptive base parameters (control/adapt.py), capped at 0.1/dt: SMC's best with the metric (15: 529 cases meet every target, 20: 531)
+  model_adaptation_per_s: 20.0   # adaptive base parameters (control/adapt.py), capped at 0.1/dt: SMC's best of 10, 15, 20 with the metric (docs/model.md)
   model_floor_nm: 0.3
   model_learn_error_rad: 0.03
   model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ (docs/model.md)
@@ -50,7 +50,7 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   model_floor_nm: 0.3            # torque floor of the normalised step (0.1: the 2 kg tool overshot to the bound)
   model_learn_error_rad: 0.03    # learns within this joint error (0.1 and 0.01: worse, docs/model.md)
   model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ: no overshoot (docs/model.md)
-  model_metric_window_s: 1.0     # steps along a least-squares covariance of the last second: all 567 cases converge (docs/model.md)
+  model_metric_window_s: 1.0     # steps along a least-squares covariance of the last second: worst RMS 0.462 → 0.358 mm (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)

@@ -217,6 +217,19 @@ def test_the_metric_is_the_least_squares_covariance_and_the_step_goes_along_it(r
     assert whitened.max() / whitened.min() > 10
 
 
+def test_a_metric_window_shorter_than_the_period_is_the_fixed_scale_step():
+    """dt/window is capped at 1: P is the prior again every cycle, so the step is the fixed-scale one."""
+    fixed = BaseParameterEstimate(ROBOT, 10.0, 0.3, 2.5, 0.004, 1.6)
+    short = BaseParameterEstimate(ROBOT, 10.0, 0.3, 2.5, 0.004, 1.6, metric_window_s=1e-4)
+    for estimate in (fixed, short):
+        estimate.model(_pose(ROBOT)[2], 0.0, 0.0)
+        for k in range(200):
+            estimate.learn(1.0, -0.5, 30.0 * math.sin(0.1 * k), 20.0 * math.cos(0.07 * k), 2e-3, -1e-3)
+    assert np.allclose(short.beta, fixed.beta, rtol=1e-9, atol=0.0)
+    assert not np.allclose(fixed.beta, fixed.nominal, rtol=1e-3)   # ... and both did learn
+    assert np.allclose(_metric(short), np.diag(short.scale2), rtol=1e-12)
+
+
 def test_the_metric_stays_between_zero_and_its_prior_at_10_ms():
     """Forgetting towards P0 keeps P ≤ P0 (whitened eigenvalues in (0, 1]) on a path that excites one
     direction only, for as long as it runs: no wind-up."""

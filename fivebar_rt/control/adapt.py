@@ -73,7 +73,8 @@ class BaseParameterEstimate:
         # grow in proportion to what the step learns, at any period (with floor² alone the direction the path
         # excites first stopped learning within tens of ms; with 1 × floor²/fraction what the end of an approach
         # taught it stayed in P for the window: docs/model.md).
-        self.metric_mix = dt / metric_window_s if metric_window_s else 0.0
+        # (a window shorter than the period forgets everything each cycle: P stays P0, the fixed-scale step)
+        self.metric_mix = min(dt / metric_window_s, 1.0) if metric_window_s else 0.0
         self.metric_noise2 = METRIC_NOISE_SCALE * self.floor2 / fraction
         self.inv_scale2 = tuple(1.0 / q for q in self.scale2)
         (self.gx, self.gy), self.gamma2, self.gamma5 = p.gravity_mps2, 0.0, 0.0

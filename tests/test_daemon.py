@@ -165,11 +165,7 @@ def test_signal_stops_the_daemon_safely_with_exit_0(tmp_path, sig):
     config = daemon_config_copy(tmp_path, ("overrun_streak: 5", "overrun_streak: 10000"))
     sock = str(tmp_path / "s.sock")
     proc = _start("run", "--sim", "--config", str(config), "--socket", sock)
-    try:
-        _wait_for_status(sock, "track", timeout_s=60, tracked_s=0.3)   # its own tracked time, not ours
-    except AssertionError:
-        proc.kill()
-        raise AssertionError(proc.communicate(timeout=20)) from None
+    _wait_for_status(sock, "track", timeout_s=60, tracked_s=0.3, proc=proc)   # its own tracked time, not ours
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -278,20 +274,27 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
                 proc.wait(5)
 
 
-def _wait_for_status(sock: str, state: str, timeout_s: float = 30.0, tracked_s: float = 0.0) -> dict:
-    """Poll the operator socket until the daemon reports `state` (and at least `tracked_s` tracked); bounded."""
+def _wait_for_status(sock: str, state: str, timeout_s: float = 30.0, tracked_s: float = 0.0, proc=None) -> dict:
+    """Poll the operator socket until the daemon reports `state` (and at least `tracked_s` tracked); bounded.
+    Given the daemon's `proc`, a timeout (or its exit) kills it and the failure carries its output."""
     from fivebar_rt.ops.client import OperatorError, request
 
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    end, seen = time.monotonic() + timeout_s, None
+    while time.monotonic() < end and (proc is None or proc.poll() is None):
         try:
             status = request(sock, "status")
-            if status.get("state") == state and (status.get("tracking") or {}).get("tracked_s", 0.0) >= tracked_s:
+            seen = status.get("state")
+            if seen == state and (status.get("tracking") or {}).get("tracked_s", 0.0) >= tracked_s:
                 return status
         except (OperatorError, OSError):
             pass
         time.sleep(0.02)
-    raise AssertionError(f"{sock}: never reported state {state!r} (tracked ≥ {tracked_s} s) within {timeout_s} s")
+    output = ""
+    if proc is not None:
+        proc.kill()
+        output = "\n".join(proc.communicate(timeout=20))
+    raise AssertionError(f"{sock}: never reported state {state!r} (tracked ≥ {tracked_s} s) within {timeout_s} s; "
+                         f"last state {seen!r}\n{output}")
 
 
 def test_sigterm_during_setup_never_enables_the_drives(tmp_path):
@@ -366,7 +369,7 @@ def test_host_stalls_of_the_whole_process_are_late_wakes_not_drive_faults(tmp_pa
     sock = str(tmp_path / "s.sock")
     proc = _start("run", "--sim", "--duration", "6", "--socket", sock)
     try:
-        _wait_for_status(sock, "track", timeout_s=60)
+        _wait_for_status(sock, "track", timeout_s=60, proc=proc)
         for _ in range(3):
             proc.send_signal(signal.SIGSTOP)
             time.sleep(0.15)

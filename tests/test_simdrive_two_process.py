@@ -99,9 +99,12 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
         enabled_at = None
         th_first = None
         for k in range(400):
-            on_time = time.monotonic_ns() - next_t <= period_ns   # a cycle after a host stall is not judged
+            started_on_time = time.monotonic_ns() - next_t <= period_ns
             master.send_sync()
             fb = master.collect(next_t + int(0.6 * period_ns))
+            # a cycle in which this process stalled (a late start, or collect returning past the period) is not
+            # judged: the drives' process cannot answer a SYNC the master sent late, nor in time for a late read
+            on_time = started_on_time and time.monotonic_ns() - next_t <= period_ns
             fresh += fb.complete and on_time
             judged += on_time
             cycles += 1

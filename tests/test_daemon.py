@@ -254,7 +254,8 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
         # A 20 ms gap in one drive's TPDOs is a fault the daemon must act on, and a host stall of the
         # bridge or the drives' process makes one: such a run must end in that safe stop, and a
         # further run (the drives stay calibrated: same process, no power cycle) must then track.
-        for _attempt in range(3):
+        # A loaded CI host once stalled three runs in a row: up to ten, each bounded by its duration.
+        for _attempt in range(10):
             daemon = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
             out, err = daemon.communicate(timeout=60)
             if daemon.returncode == 0:

@@ -230,6 +230,9 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
         (f"drive_profile: {CONFIG_DIR.parent / 'drivers'}/delta_asda/profile.yaml", f"drive_profile: {profile}"),
         # the bridge adds ms-long stalls on a loaded 2-core machine; loss detection is tested above
         ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 4"),   # the bound in time, 20 ms at 200 Hz
+        # the bridge's round trip (median 2.4–2.9 ms under load) against 0.6 × 5 ms: most of the wait in one
+        # TPDO; a TPDO later than the wait is stale data, so the bridge needs the longer wait
+        ("tpdo_wait_fraction: 0.6", "tpdo_wait_fraction: 0.9"),
         ("socket: /run/fivebar_rt/control.sock", "socket: null"),
         ("calibration_file: /var/lib/fivebar_rt/calibration.yaml", f"calibration_file: {tmp_path / 'calibration.yaml'}"))
     server = subprocess.Popen([sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel",

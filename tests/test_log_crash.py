@@ -17,8 +17,10 @@ REPO = Path(__file__).resolve().parent.parent
 RATE = 1000.0
 
 PRODUCER = textwrap.dedent("""
-    import math, os, struct, sys, time
+    import math, os, signal, struct, sys, time
     from fivebar_rt.log import CYCLE_FIELDS, LogWriter
+    # a shell's background job inherits SIGINT ignored; the daemon installs its own handler, and so does this
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     path, flush, progress = sys.argv[1], float(sys.argv[2]), sys.argv[3]
     w = LogWriter(path, {"test": "crash"}, {}, 1000.0, flush_interval_s=flush)
     w.start()
@@ -40,6 +42,8 @@ PRODUCER = textwrap.dedent("""
             delay = start + i * 1e-3 - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            elif delay < -0.01:   # after a host stall, as the daemon's clock: no burst of the cycles missed
+                start -= delay
     finally:
         w.close()
         os.pwrite(fd, struct.pack("<q", -(i + 1)), 8)  # closed cleanly after i records

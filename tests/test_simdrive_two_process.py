@@ -65,9 +65,18 @@ def bridge():
 
 
 def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
+    # Either process may be starved for 200 ms on a busy host, which the drive's 60 ms heartbeat times would
+    # (rightly) fault: patient heartbeats here, as in test_daemon's two-process test; their loss is tested in
+    # one process (test_fieldbus_master).
+    drivers = REPO_ROOT / "drivers" / "delta_asda"
+    profile_path = tmp_path / "profile.yaml"
+    profile_path.write_text((drivers / "profile.yaml").read_text()
+                            .replace("drive_consumer_ms: 60", "drive_consumer_ms: 600")
+                            .replace("master_consumer_ms: 60", "master_consumer_ms: 600")
+                            .replace("eds: delta_asda.eds", f"eds: {drivers / 'delta_asda.eds'}"))
     config = tmp_path / "daemon.yaml"
     config.write_text(yaml.safe_dump({
-        "drive_profile": str(REPO_ROOT / "drivers/delta_asda/profile.yaml"),
+        "drive_profile": str(profile_path),
         "bus": {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000},   # overridden by --bus
         "axes": {"motor2": {"node_id": 1, "direction": 1, "zero_offset_rad": math.radians(100)},
                  "motor5": {"node_id": 2, "direction": 1, "zero_offset_rad": math.radians(80)}},
@@ -75,7 +84,8 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
     child = subprocess.Popen([sys.executable, "-c", CHILD, "--config", str(config), "--bus", f"remote:{bridge}"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env={**os.environ, "PYTHONPATH": str(REPO_ROOT)}, preexec_fn=_fifo)
-    profile = load_profile(REPO_ROOT / "drivers/delta_asda/profile.yaml")
+    profile = load_profile(profile_path)
+    assert profile.heartbeat.master_consumer_ms == profile.heartbeat.drive_consumer_ms == 600
     axes = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))
     bus = None
     master = None

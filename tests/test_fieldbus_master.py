@@ -5,6 +5,7 @@ master's SDO client blocks); cyclic operation runs them on the test's thread
 through the master's `service` hook, exactly as the loop does in --sim.
 Every loop here is bounded by a cycle count or a timeout.
 """
+import dataclasses
 import itertools
 import math
 import os
@@ -90,9 +91,18 @@ class Rig:
         self.sbus.shutdown()
 
 
+def patient(profile):
+    """`profile` with 600 ms heartbeat consumers: a host stall of this process (200 ms) is then no silent master
+    to the drives' wall-clock consumer. The heartbeat tests use the profile's own times (`running_real_heartbeats`)."""
+    times = dataclasses.replace(profile.heartbeat, drive_consumer_ms=600, master_consumer_ms=600)
+    slow = dataclasses.replace(profile, heartbeat=times)
+    object.__setattr__(slow, "eds_path", profile.eds_path)   # not an init field: replace() leaves its default
+    return slow
+
+
 @pytest.fixture
 def rig(profile):
-    r = Rig(profile)
+    r = Rig(patient(profile))
     yield r
     r.close()
 
@@ -102,6 +112,15 @@ def running(rig):
     rig.setup()
     rig.enable()
     return rig
+
+
+@pytest.fixture
+def running_real_heartbeats(profile):
+    r = Rig(profile)
+    r.setup()
+    r.enable()
+    yield r
+    r.close()
 
 
 def test_boot_configure_maps_the_pdos_in_the_drives(rig, profile):
@@ -126,8 +145,8 @@ def test_boot_configure_maps_the_pdos_in_the_drives(rig, profile):
                 assert d.value(idx, 1) & 0x80000000, hex(idx)
         assert d.value(0x6060, 0) == profile.mode_of_operation == d.value(0x6061, 0)
         assert d.value(0x6072, 0) == profile.max_torque_units
-        assert d.value(0x1017, 0) == profile.heartbeat.drive_producer_ms
-        assert d.value(0x1016, 1) == (127 << 16) | profile.heartbeat.drive_consumer_ms
+        assert d.value(0x1017, 0) == rig.profile.heartbeat.drive_producer_ms
+        assert d.value(0x1016, 1) == (127 << 16) | rig.profile.heartbeat.drive_consumer_ms   # the rig's patient 600 ms
         assert d.nmt == 0x05                                          # operational after start()
     assert rig.master.states() == (CiA402State.UNKNOWN, CiA402State.UNKNOWN)   # no TPDO yet
 
@@ -240,8 +259,8 @@ def test_tpdo_delay_inside_and_beyond_the_deadline(running):
     assert rig.cycle().axes[0].fresh
 
 
-def test_drive_heartbeat_lost(running, profile):
-    rig = running
+def test_drive_heartbeat_lost(running_real_heartbeats, profile):
+    rig = running_real_heartbeats
     rig.sim.stop_heartbeat(2)
     start = time.monotonic_ns()
     rig.until(lambda fb: fb.heartbeat_lost, 10 * profile.heartbeat.master_consumer_ms, pace=True)   # a bound
@@ -293,9 +312,9 @@ def test_emcy_and_fault_then_fault_reset(running):
     assert fb.emcy[-1].code == 0x0000                                  # "error reset" EMCY
 
 
-def test_master_silent_drive_stops_itself(running, profile):
+def test_master_silent_drive_stops_itself(running_real_heartbeats, profile):
     """Consumer heartbeat 0x1016: the drives fault if the master's heartbeat stops."""
-    rig = running
+    rig = running_real_heartbeats
     end = time.monotonic() + 10 + profile.heartbeat.drive_consumer_ms / 1000       # a bound, not a speed
     while time.monotonic() < end and not all(rig.sim.drive(n).state == CiA402State.FAULT for n in (1, 2)):
         rig.sim.poll()                                   # drives keep running, the master is silent

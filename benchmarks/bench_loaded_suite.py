@@ -116,7 +116,7 @@ def main(argv=None) -> int:
                 staller.start()
             stdout, stderr = proc.communicate()
             finished.set()
-            if args.stall_ms:
+            if staller.is_alive():
                 staller.join()
             wall = time.monotonic() - started
             if args.output:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from fivebar_rt.config import CONFIG_DIR
 
@@ -17,6 +18,21 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+PATIENT_HEARTBEAT_MS = 600
+
+
+def patient_profile(source: Path, directory: Path) -> Path:
+    """The drive profile `source` written into `directory` with 600 ms heartbeat consumers (its EDS path made
+    absolute). On a busy host a process may be starved for 200 ms, which a real drive's 60 ms consumer times
+    would (rightly) fault: tests about something else use this, tests of heartbeat loss the profile's own."""
+    data = yaml.safe_load(source.read_text())
+    data["eds"] = str((source.parent / data["eds"]).resolve())
+    data["heartbeat"]["drive_consumer_ms"] = data["heartbeat"]["master_consumer_ms"] = PATIENT_HEARTBEAT_MS
+    path = directory / "profile.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
 
 
 def wait_port(port: int, timeout: float) -> None:

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from support import daemon_config_copy, free_port, wait_port
+from support import daemon_config_copy, free_port, patient_profile, wait_port
 
 from fivebar_rt import report
 from fivebar_rt.config import CONFIG_DIR
@@ -215,15 +215,9 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
     pytest.importorskip("can_remote")
     port = free_port()
     bus = f"remote:ws://127.0.0.1:{port}/"
-    # The drives are a process of their own behind a websocket bridge: on a busy host either may be
-    # starved for 200 ms, which a real drive's 60 ms heartbeat times would (rightly) fault. Patient
-    # heartbeats here; their detection is tested in process (test_fieldbus_master, the faults above).
-    drivers = CONFIG_DIR.parent / "drivers" / "delta_asda"
-    profile = tmp_path / "profile.yaml"
-    profile.write_text((drivers / "profile.yaml").read_text()
-                       .replace("drive_consumer_ms: 60", "drive_consumer_ms: 600")
-                       .replace("master_consumer_ms: 60", "master_consumer_ms: 600")
-                       .replace("eds: delta_asda.eds", f"eds: {drivers / 'delta_asda.eds'}"))
+    # The drives are a process of their own behind a websocket bridge: patient heartbeats (support.patient_profile);
+    # their loss is tested in process (test_fieldbus_master, the faults above).
+    profile = patient_profile(CONFIG_DIR.parent / "drivers" / "delta_asda" / "profile.yaml", tmp_path)
     # Both processes read the same config, so the simulated plant steps the daemon's period per SYNC.
     config = daemon_config_copy(
         tmp_path, ("rate_hz: 1000.0", "rate_hz: 200.0"), ("overrun_streak: 5", "overrun_streak: 10000"),

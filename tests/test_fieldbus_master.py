@@ -5,13 +5,14 @@ master's SDO client blocks); cyclic operation runs them on the test's thread
 through the master's `service` hook, exactly as the loop does in --sim.
 Every loop here is bounded by a cycle count or a timeout.
 """
-import dataclasses
 import itertools
 import math
 import os
 import time
+from pathlib import Path
 
 import pytest
+from support import patient_profile
 
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, FieldbusError, Master, load_profile, open_bus
@@ -91,18 +92,11 @@ class Rig:
         self.sbus.shutdown()
 
 
-def patient(profile):
-    """`profile` with 600 ms heartbeat consumers: a host stall of this process (200 ms) is then no silent master
-    to the drives' wall-clock consumer. The heartbeat tests use the profile's own times (`running_real_heartbeats`)."""
-    times = dataclasses.replace(profile.heartbeat, drive_consumer_ms=600, master_consumer_ms=600)
-    slow = dataclasses.replace(profile, heartbeat=times)
-    object.__setattr__(slow, "eds_path", profile.eds_path)   # not an init field: replace() leaves its default
-    return slow
-
-
 @pytest.fixture
-def rig(profile):
-    r = Rig(patient(profile))
+def rig(tmp_path):
+    # patient heartbeats (support.patient_profile): a host stall of this process would otherwise look like a silent
+    # master to the drives' wall-clock consumer; the heartbeat tests use the profile's own (`running_real_heartbeats`)
+    r = Rig(load_profile(patient_profile(Path(PROFILE), tmp_path)))
     yield r
     r.close()
 

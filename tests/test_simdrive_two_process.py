@@ -15,7 +15,7 @@ import time
 
 import pytest
 import yaml
-from support import free_port, wait_port
+from support import PATIENT_HEARTBEAT_MS, free_port, patient_profile, wait_port
 
 from fivebar_rt.config import REPO_ROOT
 from fivebar_rt.fieldbus import AxisConfig, CiA402State, Master, load_profile, open_bus
@@ -65,15 +65,8 @@ def bridge():
 
 
 def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
-    # Either process may be starved for 200 ms on a busy host, which the drive's 60 ms heartbeat times would
-    # (rightly) fault: patient heartbeats here, as in test_daemon's two-process test; their loss is tested in
-    # one process (test_fieldbus_master).
-    drivers = REPO_ROOT / "drivers" / "delta_asda"
-    profile_path = tmp_path / "profile.yaml"
-    profile_path.write_text((drivers / "profile.yaml").read_text()
-                            .replace("drive_consumer_ms: 60", "drive_consumer_ms: 600")
-                            .replace("master_consumer_ms: 60", "master_consumer_ms: 600")
-                            .replace("eds: delta_asda.eds", f"eds: {drivers / 'delta_asda.eds'}"))
+    # patient heartbeats (support.patient_profile); their loss is tested in one process (test_fieldbus_master)
+    profile_path = patient_profile(REPO_ROOT / "drivers" / "delta_asda" / "profile.yaml", tmp_path)
     config = tmp_path / "daemon.yaml"
     config.write_text(yaml.safe_dump({
         "drive_profile": str(profile_path),
@@ -85,7 +78,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env={**os.environ, "PYTHONPATH": str(REPO_ROOT)}, preexec_fn=_fifo)
     profile = load_profile(profile_path)
-    assert profile.heartbeat.master_consumer_ms == profile.heartbeat.drive_consumer_ms == 600
+    assert profile.heartbeat.master_consumer_ms == profile.heartbeat.drive_consumer_ms == PATIENT_HEARTBEAT_MS
     axes = (AxisConfig(1, 1, math.radians(100)), AxisConfig(2, 1, math.radians(80)))
     bus = None
     master = None
@@ -108,6 +101,9 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
         period_ns = int(period * 1e9)
         next_t = time.monotonic_ns()
         window = collections.deque(maxlen=WINDOW)   # freshness of the last judged cycles
+
+        def fresh_enough():
+            return len(window) == WINDOW and sum(window) >= 0.95 * WINDOW
         cycles = 0
         enabled_at = None
         th_first = None
@@ -127,14 +123,13 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
                 th_first = fb.axes[0].angle_rad
                 window.clear()
             master.command(0.2, -0.2)
-            if (enabled_at is not None and k - enabled_at >= 120 and len(window) == WINDOW
-                    and sum(window) >= 0.95 * WINDOW):
+            if enabled_at is not None and k - enabled_at >= 120 and fresh_enough():
                 break
             next_t += period_ns
             time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9))
         assert enabled_at is not None and enabled_at < 30, master.states()
         assert cycles - enabled_at >= 120
-        assert len(window) == WINDOW and sum(window) >= 0.95 * WINDOW, (sum(window), len(window), cycles)
+        assert fresh_enough(), (sum(window), len(window), cycles)
         assert master.states() == (CiA402State.OPERATION_ENABLED,) * 2
         # constant torque on the stand-in plant: axis 2 speeds up forwards, axis 5 backwards
         assert fb.axes[0].angle_rad - th_first > 0.05

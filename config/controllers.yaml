@@ -25,6 +25,8 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   model_learn_error_rad: 0.03
   model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ (docs/model.md)
   model_metric_window_s: 1.0     # steps along a least-squares covariance of the last second (docs/model.md)
+  approach_fit: true             # least squares on each approach's torque and motion: 1.2 kg+ tools within 1 mm sooner (docs/model.md)
+  mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
@@ -51,6 +53,8 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   model_learn_error_rad: 0.03    # learns within this joint error (0.1 and 0.01: worse, docs/model.md)
   model_residual_hz: 10.0        # learns on the torque the model misses, from M·ṡ = switch − Δ: no overshoot (docs/model.md)
   model_metric_window_s: 1.0     # steps along a least-squares covariance of the last second: worst RMS 0.462 → 0.358 mm (docs/model.md)
+  approach_fit: true             # least squares on each approach's torque and motion (docs/model.md)
+  mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model: with both, 40 → 3 cases miss a target (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)

@@ -198,10 +198,11 @@ def test_hold_model_is_the_mean_model_over_the_period_the_torque_acts():
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
 def test_hold_model_on_the_exact_model_cuts_the_10_ms_lemniscate_error(law):
     """The model known exactly (the daemon's nominal plant, no tool, no friction): what is left at 10 ms
-    is sampling. Off: 0.85 mm RMS over the second half (FSMC), on: 0.28."""
+    is sampling. Off: 0.85 mm RMS over the second half (FSMC), on: 0.28 (the options that came after it off,
+    so this is the hold model's own effect)."""
     scenario = load_scenario(LEMNISCATE_10MS)
-    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"hold_model": on,
-                                                                                   "reference_preview": False}}),
+    later = {"reference_preview": False, "approach_fit": False, "mass_scaled_switching": False}
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"hold_model": on, **later}}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_rms_mm < 0.5 * runs[False].converged_rms_mm, runs
     assert runs[True].converged_max_mm < 1.0 < runs[False].converged_max_mm, runs

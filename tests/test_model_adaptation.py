@@ -99,6 +99,9 @@ def _run(law: str, scenario: str, **gains):
     return tracking_metrics(run.data)
 
 
+# the options that came after the residual and the metric, off: their tests measure each alone
+LATER_OFF = {"approach_fit": False, "mass_scaled_switching": False}
+
 HEAVY = "path=circle,start=fig4,dt=8ms,speed=1.5,payload=1.8kg,mass=1.3x,inertia=1.2x,coulomb=0.05Nm"
 
 
@@ -146,7 +149,7 @@ def test_learning_on_the_residual_torque_does_not_overshoot_the_tool_mass(law, m
             trace.append(self.beta[4])
             return original(self, ls, w2, w5)
         monkeypatch.setattr(BaseParameterEstimate, "model", model)
-        metrics[hz] = _run(law, TOOL_AFTER_APPROACH, model_residual_hz=hz)
+        metrics[hz] = _run(law, TOOL_AFTER_APPROACH, model_residual_hz=hz, **LATER_OFF)
         peaks[hz] = max(trace)
     plant = load_scenario(TOOL_AFTER_APPROACH).plant
     truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[4]
@@ -164,7 +167,8 @@ def test_the_residual_cut_off_is_a_config_key_with_a_range():
 CASES = [("fig5-circle", "smc", {}), ("fig5-circle", "fsmc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {})]
 
 
-@pytest.mark.parametrize("before, option", [("8400b12", "model_residual_hz"), ("0d67a37", "model_metric_window_s")])
+@pytest.mark.parametrize("before, option", [("8400b12", "model_residual_hz"), ("0d67a37", "model_metric_window_s"),
+                                            ("d01f051", "approach_fit and mass_scaled_switching")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     tree = code_as_of(before, tmp_path, f"the code before {option}")
     repo = CONFIG_DIR.parent
@@ -259,7 +263,7 @@ def test_the_metric_learns_the_heavier_links_at_10_ms(monkeypatch):
             trace.append(list(self.beta))
             return original(self, ls, w2, w5)
         monkeypatch.setattr(BaseParameterEstimate, "model", model)
-        metrics[window] = _run("fsmc", LINKS_AT_10_MS, model_metric_window_s=window)
+        metrics[window] = _run("fsmc", LINKS_AT_10_MS, model_metric_window_s=window, **LATER_OFF)
     plant = load_scenario(LINKS_AT_10_MS).plant
     truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[:5]
     sigma = np.sqrt(BaseParameterEstimate(ROBOT, 10.0, 0.3, SHIPPED.fsmc.payload_max_kg, 0.01, 1.6).scale2)

@@ -14,6 +14,10 @@ link inertias, 2 kg and 0.01 kg·m², learn in the same time.
 The bounds are what masses and inertias from `MASS_RANGE` of the model's, with a payload from 0 to
 payload_max_kg, can give: M̂ stays a physical robot's.
 
+Away from the path, with the laws' `approach_fit`, `ApproachFit` fits β (and the motors' friction) by least
+squares to the torque sent and the motion it gave; the estimate takes that fit as the law reaches the path,
+and the gradient refines it from there (docs/model.md, "Approach fit").
+
 With a metric window (the laws' `model_metric_window_s` > 0) the step is taken along P instead of the fixed
 σⱼ²: P is the covariance of a least-squares estimate of β over the last window of the path, P0 = diag(σⱼ²) its
 prior, so parameters the path excites together are told apart (docs/model.md, "Metric").
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 
 import numpy as np
 
@@ -126,18 +131,8 @@ class BaseParameterEstimate:
         Y is taken at the pose `model` last saw with the reference's speeds and accelerations (w, a):
         desired compensation (Sadegh–Horowitz). Y(q, q̇, q̈_d − λė) would hold −λė, which correlates with
         s = ė + λe itself and drove the payload mass to its bound at 10 ms."""
-        l2, l3, l4, l5 = self.lengths
-        c2, sin2, c3, s3, c4, s4, c5, sin5, det, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
-        # `model`'s convective terms again, at the reference's speeds (written in for the same reason)
-        w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
-        u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
-        rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
-        ry = u2 * sin2 + u3 * s3 - u5 * sin5 - u4 * s4
-        acc3 = d32 * a2 + d35 * a5 + (rx * c4 + ry * s4) / (l3 * det)
-        acc4 = d42 * a2 + d45 * a5 + (rx * c3 + ry * s3) / (l4 * det)
-        px = -l2 * sin2 * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
-        py = l2 * c2 * a2 - u2 * sin2 + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
-        y52, y55 = j11 * px + j21 * py, j12 * px + j22 * py
+        acc3, acc4, y52, y55 = self.motion(self.pose, w2, w5, a2, a5)
+        _, _, _, _, _, _, _, _, _, d32, d35, d42, d45, _, _, _, _ = self.pose
         if self.metric_mix:
             self._metric_step(a2, acc3 * d32, acc4 * d42, y52, a5, acc3 * d35, acc4 * d45, y55, s2, s5)
             return
@@ -155,6 +150,37 @@ class BaseParameterEstimate:
         self.beta = [lo1 if b1 < lo1 else (hi1 if b1 > hi1 else b1), lo2 if b2 < lo2 else (hi2 if b2 > hi2 else b2),
                      lo3 if b3 < lo3 else (hi3 if b3 > hi3 else b3), lo4 if b4 < lo4 else (hi4 if b4 > hi4 else b4),
                      lo5 if b5 < lo5 else (hi5 if b5 > hi5 else b5)]
+
+    def model_mass(self) -> tuple[float, float, float]:
+        """(m11, m12, m22) of the model's own robot (β of the model) at the pose `model` last saw."""
+        b1, b2, b3, b4, b5 = self.nominal
+        _, _, _, _, _, _, _, _, _, d32, d35, d42, d45, j11, j12, j21, j22 = self.pose
+        return (b1 + b3 * d32 * d32 + b4 * d42 * d42 + b5 * (j11 * j11 + j21 * j21),
+                b3 * d32 * d35 + b4 * d42 * d45 + b5 * (j11 * j12 + j21 * j22),
+                b2 + b3 * d35 * d35 + b4 * d45 * d45 + b5 * (j12 * j12 + j22 * j22))
+
+    def pose_of(self, ls) -> tuple:
+        """`model`'s pose tuple of a link state (for a sample other than the one `model` saw)."""
+        l2, l3 = self.lengths[0], self.lengths[1]
+        c2, s2, c3, s3, c4, s4, c5, s5, _, _, det, d32, d35, d42, d45 = ls
+        return (c2, s2, c3, s3, c4, s4, c5, s5, det, d32, d35, d42, d45, -l2 * s2 - l3 * s3 * d32, -l3 * s3 * d35,
+                l2 * c2 + l3 * c3 * d32, l3 * c3 * d35)
+
+    def motion(self, pose, w2: float, w5: float, a2: float, a5: float) -> tuple[float, float, float, float]:
+        """(θ̈₃, θ̈₄, Y₅₂, Y₅₅) at this pose and these motor speeds and accelerations: the regressor's columns
+        are (a₂, 0), (0, a₅), θ̈₃·(d32, d35), θ̈₄·(d42, d45) and (Y₅₂, Y₅₅)."""
+        l2, l3, l4, l5 = self.lengths
+        c2, sin2, c3, s3, c4, s4, c5, sin5, det, d32, d35, d42, d45, j11, j12, j21, j22 = pose
+        # `model`'s convective terms again, at these speeds (written in for the same reason)
+        w3, w4 = d32 * w2 + d35 * w5, d42 * w2 + d45 * w5
+        u2, u3, u4, u5 = l2 * w2 * w2, l3 * w3 * w3, l4 * w4 * w4, l5 * w5 * w5
+        rx = u2 * c2 + u3 * c3 - u5 * c5 - u4 * c4
+        ry = u2 * sin2 + u3 * s3 - u5 * sin5 - u4 * s4
+        acc3 = d32 * a2 + d35 * a5 + (rx * c4 + ry * s4) / (l3 * det)
+        acc4 = d42 * a2 + d45 * a5 + (rx * c3 + ry * s3) / (l4 * det)
+        px = -l2 * sin2 * a2 - u2 * c2 - l3 * (s3 * acc3 + c3 * w3 * w3) - self.gx
+        py = l2 * c2 * a2 - u2 * sin2 + l3 * (c3 * acc3 - s3 * w3 * w3) - self.gy
+        return acc3, acc4, j11 * px + j21 * py, j12 * px + j22 * py
 
     def _metric_step(self, x1, x3, x4, x5, z2, z3, z4, z5, s2, s5) -> None:
         """`learn`'s step along the metric P, then P's update by this cycle's regressor Y (rows x = motor 2's,
@@ -211,3 +237,109 @@ class BaseParameterEstimate:
             keep * (p35 - u3 * g5 - v3 * h5),
             keep * (p44 - u4 * g4 - v4 * h4) + mix * q4, keep * (p45 - u4 * g5 - v4 * h5),
             keep * (p55 - u5 * g5 - v5 * h5) + mix * q5]
+
+
+#: rows of the approach fit are second differences over ±this: with 17-bit angles, one count over
+#: (4 ms)² is 3 rad/s², too coarse for an approach's 20 rad/s²; over (20 ms)² it is 0.12
+FIT_HALF_WIDTH_S = 0.02
+#: and one row is taken every this (at least every period)
+FIT_ROW_EVERY_S = 0.005
+#: the fit's prior on the motors' viscous and Coulomb friction (N·m·s/rad, N·m): what the robot may have
+FIT_FRICTION_SCALE = (0.02, 0.02, 0.15, 0.15)
+#: the friction's sign changes over this speed in the fit's columns (rad/s)
+FIT_FRICTION_SMOOTHING_RADPS = 0.05
+#: what a row's torque misses of the model's (N·m): sampling, the second difference's approximation
+FIT_NOISE_NM = 0.05
+#: fewer rows than this leave the estimate as it was (two per unknown)
+FIT_MIN_ROWS = 18
+
+
+class ApproachFit:
+    """A least-squares fit of β and the motors' friction to the torque sent on an approach, where the
+    estimate's gradient cannot learn (the error is the approach's, the torque often clipped).
+
+    The torque that acts is known exactly, clipped or not, so the robot's own equation τ = Y(q, q̇, q̈)·β
+    + friction can be fitted directly. Its accelerations come from the encoder angles: the second difference
+    θ(t+H) − 2θ(t) + θ(t−H) is the integral of q̈ against the triangle of half-width H around t, and the same
+    difference of the torque's double integral is τ's against the same triangle, so both sides of each row
+    see one filter (and the torque delay is in the integral: the torque integrated over [t_{k−1}, t_k] is
+    the one sent at k−2). A row per axis every FIT_ROW_EVERY_S, at the pose of its middle sample (in numpy:
+    rows come on approaches only, at most one a cycle and every 5 ms at 1 kHz); the fit is Bayesian
+    around the estimate's β with σⱼ (and FIT_FRICTION_SCALE) as its prior, so a path that excites a
+    direction little leaves it where it was."""
+
+    def __init__(self, estimate: BaseParameterEstimate, dt: float):
+        self.estimate, self.dt = estimate, dt
+        self.h = max(1, round(FIT_HALF_WIDTH_S / dt))
+        self.every = max(1, round(FIT_ROW_EVERY_S / dt))
+        self.span = 2 * self.h + 1
+        self.inv_h2 = 1.0 / (self.h * dt) ** 2
+        self.inv_2h = 0.5 / (self.h * dt)
+        self.prior = np.diag([1.0 / q for q in estimate.scale2] + [1.0 / (s * s) for s in FIT_FRICTION_SCALE])
+        # rows overlap: each sample is in 2h/every of them, so the rows hold that many times less information
+        # than as many independent ones would
+        self.inv_noise2 = self.every / (2 * self.h * FIT_NOISE_NM * FIT_NOISE_NM)
+        self.reset()
+
+    def reset(self) -> None:
+        self.k = 0
+        n = self.span
+        self.angles = [(0.0, 0.0)] * n
+        self.integrals = [(0.0, 0.0)] * n
+        self.poses: list = [None] * n
+        self.i1 = [0.0, 0.0]   # ∫τ and ∫∫τ since the fit started
+        self.i2 = [0.0, 0.0]
+        self.info = np.zeros((9, 9))
+        self.rhs = np.zeros(9)
+        self.rows = 0
+
+    def observe(self, th2: float, th5: float, ls, acting2: float, acting5: float) -> None:
+        """This sample (the encoder angles, their link state) and the torque that acted since the last one."""
+        dt = self.dt
+        i1, i2 = self.i1, self.i2
+        i2[0] += dt * (i1[0] + 0.5 * dt * acting2)
+        i2[1] += dt * (i1[1] + 0.5 * dt * acting5)
+        i1[0] += dt * acting2
+        i1[1] += dt * acting5
+        k, n = self.k, self.span
+        slot = k % n
+        self.angles[slot], self.integrals[slot], self.poses[slot] = (th2, th5), (i2[0], i2[1]), ls
+        self.k = k + 1
+        if k >= 2 * self.h and (k - 2 * self.h) % self.every == 0:
+            self._row(slot, (k - self.h) % n, (k - 2 * self.h) % n)
+
+    def _row(self, now: int, mid: int, first: int) -> None:
+        (a2n, a5n), (a2m, a5m), (a2f, a5f) = self.angles[now], self.angles[mid], self.angles[first]
+        (t2n, t5n), (t2m, t5m), (t2f, t5f) = self.integrals[now], self.integrals[mid], self.integrals[first]
+        inv_h2, inv_2h = self.inv_h2, self.inv_2h
+        w2, w5 = (a2n - a2f) * inv_2h, (a5n - a5f) * inv_2h
+        acc2, acc5 = (a2n - 2.0 * a2m + a2f) * inv_h2, (a5n - 2.0 * a5m + a5f) * inv_h2
+        est = self.estimate
+        pose = est.pose_of(self.poses[mid])
+        acc3, acc4, y52, y55 = est.motion(pose, w2, w5, acc2, acc5)
+        d32, d35, d42, d45 = pose[9:13]
+        eps = FIT_FRICTION_SMOOTHING_RADPS
+        rows = np.array([[acc2, 0.0, acc3 * d32, acc4 * d42, y52, w2, 0.0, math.tanh(w2 / eps), 0.0],
+                         [0.0, acc5, acc3 * d35, acc4 * d45, y55, 0.0, w5, 0.0, math.tanh(w5 / eps)]])
+        tau2, tau5 = (t2n - 2.0 * t2m + t2f) * inv_h2, (t5n - 2.0 * t5m + t5f) * inv_h2
+        if est.gamma2 or est.gamma5:   # the links' first moments are the model's, not fitted
+            c2, s2, c5, s5 = pose[0], pose[1], pose[6], pose[7]
+            tau2 += est.gamma2 * (est.gy * c2 - est.gx * s2)
+            tau5 += est.gamma5 * (est.gy * c5 - est.gx * s5)
+        self.info += rows.T @ rows
+        self.rhs += rows.T @ np.array([tau2, tau5])
+        self.rows += 1
+
+    def apply(self) -> tuple[float, float] | None:
+        """Move the estimate's β to the fit (within its bounds) and start a new fit; the motors' Coulomb
+        friction it found, or None when there were too few rows to fit (the estimate is then unchanged)."""
+        if self.rows < FIT_MIN_ROWS:
+            self.reset()
+            return None
+        est = self.estimate
+        prior_mean = np.array(list(est.beta) + [0.0] * 4)
+        w = self.inv_noise2
+        x = np.linalg.solve(self.prior + w * self.info, self.prior @ prior_mean + w * self.rhs)
+        est.beta = np.clip(x[:5], est.low, est.high).tolist()
+        self.reset()
+        return max(float(x[7]), 0.0), max(float(x[8]), 0.0)

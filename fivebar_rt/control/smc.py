@@ -13,17 +13,18 @@ low-passed torque nothing else explains. A boundary-layer term alone leaves an
 error in proportion to what the model does not know, and its gain cannot grow
 without limit-cycling at 5 ms. Issue 12 added the adaptive base parameters
 (control/adapt.py: the model itself learned, every mass property), the one-step
-predictor and the hold feed-forward (control/predict.py).
+predictor and the hold feed-forward (control/predict.py), the approach fit that gives the
+estimate its start, and a switching term scaled by how much heavier the estimated robot is.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from math import tanh
+from math import sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
-from .adapt import BaseParameterEstimate
+from .adapt import ApproachFit, BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
 from .predict import HoldAcceleration, HoldModel, ahead
@@ -32,6 +33,10 @@ FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this 
 # Periods above this scale the normalised Ṡ by (dt/knee)²: with c = 2 the rate input limit-cycled at 10 ms
 # (torque variation 25× that of 1 ms), with c ≥ 8 there not (docs/fuzzy.md).
 SDOT_KNEE_S = 0.005
+# After an approach fit the gradient waits this long (of the cycles it could learn in): the approach's transient
+# is still in the residual's filters and off the reference the regressor is taken at, and learning on it took a
+# fitted 0.56 kg mass at P (0.59 true) to 2.5 kg within 0.2 s (docs/model.md)
+FIT_HOLDOFF_S = 0.1
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
 
@@ -70,6 +75,12 @@ class SlidingGains:
     # > 0: the estimate steps along the covariance of a least-squares fit of β over this much of the path,
     # not the fixed σ² (control/adapt.py), so what the path excites together is told apart (0 = off)
     model_metric_window_s: float = checked(0.0, Range(0.0, 100.0, "s"), "a window in seconds (0 = off)")
+    # true: away from the path the estimate is fitted by least squares to the torque sent and the motion it
+    # gave (control/adapt.py ApproachFit), and takes the fit as the law comes within model_learn_error_rad
+    approach_fit: bool = False
+    # true: the switching torque is M̂·M⁻¹ (M the model's robot) times the law's, so the s-loop's bandwidth stays
+    # the model's when the estimate finds a heavier robot (a tool) instead of falling as K/M̂
+    mass_scaled_switching: bool = False
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
@@ -129,6 +140,10 @@ class _SlidingBase:
                                                gains.model_metric_window_s)
                          if gains.model_adaptation_per_s else None)
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
+        estimate = self.estimate
+        self.model_mass = estimate.model_mass if gains.mass_scaled_switching and estimate is not None else None
+        self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
+        self.fit = ApproachFit(self.estimate, dt) if gains.approach_fit and self.estimate is not None else None
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
@@ -149,14 +164,19 @@ class _SlidingBase:
         self.disturbance2 = self.disturbance5 = 0.0
         self.payload = self.coulomb2 = self.coulomb5 = 0.0
         self.commanded2 = self.commanded5 = 0.0
+        self.acting2 = self.acting5 = 0.0   # the torques that acted over the period up to this sample
+        self.near_path = False   # (approach_fit) the last sample's joint errors were within the learning band
+        self.holdoff = 0
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
-        self.m11 = self.m22 = 0.0   # this cycle's M₁₁, M₂₂ (the fuzzy law's normalised ṡ)
+        self.m11 = self.m12 = self.m22 = 0.0   # this cycle's M̂ (the fuzzy law's normalised ṡ, mass_scaled_switching)
         self.switch2 = self.switch5 = 0.0   # the switching torques in flight (as the limit left them)
         self.residual_sdot2 = self.residual_sdot5 = self.switch_lp2 = self.switch_lp5 = 0.0   # model_residual_hz's
         if self.estimate is not None:
             self.estimate.reset()
+        if self.fit is not None:
+            self.fit.reset()
         if self.hold is not None:
             self.hold.reset()
         if self.hold_model is not None:
@@ -164,6 +184,7 @@ class _SlidingBase:
 
     def torque_applied(self, tau2: float, tau5: float) -> None:
         """The torques this cycle actually sent (after limits); they act one period later."""
+        self.acting2, self.acting5 = self.flight2, self.flight5
         self.flight2, self.flight5 = tau2, tau5
         if self.dob_alpha:   # only the disturbance observer reads them
             a = self.applied
@@ -190,6 +211,17 @@ class _SlidingBase:
         planned = self.planned   # this cycle's look-ahead, if the control step gave one
         if planned is not None:
             self.planned = None
+        fit = self.fit
+        if fit is not None and self.near_path and fit.k:
+            # the approach ended last cycle: its fit replaces the estimate (the hold model's last sample is
+            # the old model's, not a change to extrapolate)
+            coulomb = fit.apply()
+            if coulomb is not None:
+                self.holdoff = self.fit_holdoff
+                if self.gamma_f:
+                    self.coulomb2, self.coulomb5 = coulomb
+            if self.hold_model is not None:
+                self.hold_model.reset()
         if estimate is None:
             m11, m12, m22, h2, h5 = self.mass_and_bias(state.links, w2, w5)
         else:
@@ -208,6 +240,11 @@ class _SlidingBase:
             mw2, mw5 = w2, w5
             ed2, ed5 = w2 - ref.w2, w5 - ref.w5
             e2, e5 = state.th2 - ref.th2, state.th5 - ref.th5
+        if fit is not None:
+            eb = self.learn_band
+            self.near_path = near = -eb < e2 < eb and -eb < e5 < eb
+            if not near:
+                fit.observe(state.th2, state.th5, state.links, self.acting2, self.acting5)
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain
@@ -254,7 +291,9 @@ class _SlidingBase:
             adapt = not self.clipped and -band < s2 < band and -band < s5 < band
             if estimate is not None and adapt:
                 eb = self.learn_band   # near the path only: the approach's residuals are not the model's
-                if -eb < e2 < eb and -eb < e5 < eb and -band < r2 < band and -band < r5 < band:
+                if self.holdoff:
+                    self.holdoff -= 1
+                elif -eb < e2 < eb and -eb < e5 < eb and -band < r2 < band and -band < r5 < band:
                     estimate.learn(ref.w2, ref.w5, ref.a2, ref.a5, r2, r5)
             if self.gamma:
                 # Payload torque m·Y, Y = Jᵀp̈_d on the reference (desired compensation, tabulated
@@ -280,7 +319,9 @@ class _SlidingBase:
                 # on the path: the approach's accelerations leave residuals in s it would take for friction.
                 r2, r5 = tanh(w2 / FRICTION_SMOOTHING_RADPS), tanh(w5 / FRICTION_SMOOTHING_RADPS)
                 c2, c5 = self.coulomb2, self.coulomb5
-                eb = self.error_band
+                # (with an approach fit, only within the learning band: the fit's friction is nearer than what
+                # the end of an approach teaches, which took 0.04 N·m to 0.7)
+                eb = self.learn_band if self.fit is not None else self.error_band
                 if adapt and -eb < e2 < eb and -eb < e5 < eb:
                     step = self.friction_step
                     c2, c5 = c2 - step * s2 * r2, c5 - step * s5 * r5
@@ -310,7 +351,17 @@ class _SlidingBase:
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5
-        self.m11, self.m22 = m11, m22
+        self.m11, self.m12, self.m22 = m11, m12, m22
+
+    def _mass_scaled(self, switch2: float, switch5: float, n11: float, n12: float, n22: float) -> tuple[float, float]:
+        """The switching torques times how much heavier M̂ is than M = (n11, n12, n22), the model's robot at this
+        pose, in every direction: the smaller root λ of det(M̂ − λM) = 0, and never below 1."""
+        m11, m12, m22 = self.m11, self.m12, self.m22
+        det = n11 * n22 - n12 * n12
+        half_b = 0.5 * (m11 * n22 + m22 * n11 - 2.0 * m12 * n12)
+        disc = half_b * half_b - det * (m11 * m22 - m12 * m12)
+        low = (half_b - sqrt(disc if disc > 0.0 else 0.0)) / det
+        return (switch2 * low, switch5 * low) if low > 1.0 else (switch2, switch5)
 
 
 class SlidingMode(_SlidingBase):
@@ -327,8 +378,10 @@ class SlidingMode(_SlidingBase):
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        out.switch2 = switch2 = -k * tanh(out.s2 / phi)
-        out.switch5 = switch5 = -k * tanh(out.s5 / phi)
+        switch2, switch5 = -k * tanh(out.s2 / phi), -k * tanh(out.s5 / phi)
+        if self.model_mass is not None:
+            switch2, switch5 = self._mass_scaled(switch2, switch5, *self.model_mass())
+        out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5
@@ -356,12 +409,20 @@ class FuzzySlidingMode(_SlidingBase):
         self._surface(state, ref, out)
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
         per = self.sdot_per_inertia
+        m11, m22 = self.m11, self.m22
+        model_mass = self.model_mass
+        if model_mass is not None:   # the output then gives s the rate k_f/M_ii of the model's robot, not of M̂
+            n11, n12, n22 = model_mass()
+            m11, m22 = n11, n22
         if per:
-            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * self.m11 * per)
-            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * self.m22 * per)
+            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * m11 * per)
+            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * m22 * per)
         else:
-            out.switch2 = switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
-            out.switch5 = switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
+            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+        if model_mass is not None:
+            switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
+        out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2
         out.tau5 = self.commanded5 = out.tau_hat5 + switch5

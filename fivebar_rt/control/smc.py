@@ -33,9 +33,9 @@ FRICTION_SMOOTHING_RADPS = 0.05   # the Coulomb estimate changes sign over this 
 # Periods above this scale the normalised Ṡ by (dt/knee)²: with c = 2 the rate input limit-cycled at 10 ms
 # (torque variation 25× that of 1 ms), with c ≥ 8 there not (docs/fuzzy.md).
 SDOT_KNEE_S = 0.005
-# After an approach fit the gradient waits this long (of the cycles it could learn in): the approach's transient
-# is still in the residual's filters and off the reference the regressor is taken at, and learning on it took a
-# fitted 0.56 kg mass at P (0.59 true) to 2.5 kg within 0.2 s (docs/model.md)
+# After an approach fit the gradient and the Coulomb estimate wait this long (of the cycles they could learn in):
+# the approach's transient is still in the residual's filters and off the reference the regressor is taken at, and
+# learning on it took a fitted 0.56 kg mass at P (0.59 true) to 2.5 kg within 0.2 s (docs/model.md)
 FIT_HOLDOFF_S = 0.1
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
@@ -322,7 +322,7 @@ class _SlidingBase:
                 # (with an approach fit, only within the learning band: the fit's friction is nearer than what
                 # the end of an approach teaches, which took 0.04 N·m to 0.7)
                 eb = self.learn_band if self.fit is not None else self.error_band
-                if adapt and -eb < e2 < eb and -eb < e5 < eb:
+                if adapt and not self.holdoff and -eb < e2 < eb and -eb < e5 < eb:
                     step = self.friction_step
                     c2, c5 = c2 - step * s2 * r2, c5 - step * s5 * r5
                     c2, c5 = c2 if c2 > 0.0 else 0.0, c5 if c5 > 0.0 else 0.0

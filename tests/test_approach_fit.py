@@ -110,26 +110,29 @@ def test_too_few_rows_leave_the_estimate_as_it_was():
 
 
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
-def test_the_law_takes_the_fit_at_the_path_and_then_waits_before_its_gradient(law, monkeypatch):
+def test_the_law_takes_the_fit_at_the_path_and_then_waits_before_its_gradient(law):
     """In the closed loop the estimate stays the model's through the approach, jumps to the fit on the cycle
-    after the joint errors come within model_learn_error_rad (the mass at P within 10 % of the plant's), then
-    holds it for FIT_HOLDOFF_S of learning cycles."""
+    after the joint errors come within model_learn_error_rad (the mass at P within 10 % of the plant's, the
+    Coulomb estimates the fit's), then holds both for FIT_HOLDOFF_S of learning cycles."""
     trace = []
-    original = BaseParameterEstimate.model
 
-    def model(self, ls, w2, w5):
-        trace.append(tuple(self.beta))
-        return original(self, ls, w2, w5)
-    monkeypatch.setattr(BaseParameterEstimate, "model", model)
+    def on_cycle(k, step):
+        law_ = step.controller
+        trace.append((tuple(law_.estimate.beta), law_.coulomb2, law_.coulomb5))
     scenario = load_scenario(HEAVY_LINE)
-    simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"mass_scaled_switching": "false"}), scenario, law)
-    changes = [k for k in range(1, len(trace)) if trace[k] != trace[k - 1]]
+    simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"mass_scaled_switching": "false"}), scenario, law,
+             on_cycle=on_cycle)
+    betas = [beta for beta, _, _ in trace]
+    changes = [k for k in range(1, len(trace)) if betas[k] != betas[k - 1]]
     first = changes[0]
-    nominal = tuple(base_parameters(ROBOT.params)[:5])
-    assert trace[first - 1] == pytest.approx(nominal) and 0.2 < first * scenario.dt_s < 0.6
+    assert betas[first - 1] == pytest.approx(tuple(base_parameters(ROBOT.params)[:5]))
+    assert 0.2 < first * scenario.dt_s < 0.6
     truth = _plant_beta(HEAVY_LINE)
-    assert abs(trace[first][4] - truth[4]) < 0.1 * truth[4], (trace[first], truth)
-    assert changes[1] - first >= round(FIT_HOLDOFF_S / scenario.dt_s)
+    assert abs(betas[first][4] - truth[4]) < 0.1 * truth[4], (betas[first], truth)
+    wait = round(FIT_HOLDOFF_S / scenario.dt_s)
+    assert changes[1] - first >= wait
+    assert len({(c2, c5) for _, c2, c5 in trace[first:first + wait]}) == 1   # the fit's, held
+    assert trace[first][1:] != trace[first - 1][1:]
 
 
 @pytest.mark.parametrize("law", ["smc", "fsmc"])

@@ -24,7 +24,7 @@ from math import sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
-from .adapt import ApproachFit, BaseParameterEstimate
+from .adapt import FIT_MIN_ROWS, ApproachFit, BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
 from .predict import HoldAcceleration, HoldModel, ahead
@@ -245,6 +245,8 @@ class _SlidingBase:
             self.near_path = near = -eb < e2 < eb and -eb < e5 < eb
             if not near:
                 fit.observe(state.th2, state.th5, state.links, self.acting2, self.acting5)
+            elif fit.rows >= FIT_MIN_ROWS:   # the fit lands next cycle: what would learn now, waits already
+                self.holdoff = self.fit_holdoff
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain

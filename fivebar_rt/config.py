@@ -64,6 +64,9 @@ class ConfigError(Exception):
         where = f"{self.source}: {self.key}" if key else self.source
         super().__init__(f"{where}: {self.expected}")
 
+    def __reduce__(self):   # rebuilt from its three parts: raised in a sweep's worker, it reaches the caller
+        return type(self), (self.source, self.key, self.expected)
+
 
 class Invalid(ValueError):
     """A cross-key rule broken inside one dataclass (`__post_init__`), naming the key it blames."""
@@ -71,6 +74,9 @@ class Invalid(ValueError):
     def __init__(self, key: str, text: str):
         self.key = key
         super().__init__(text)
+
+    def __reduce__(self):
+        return type(self), (self.key, str(self))
 
 
 class _Refused(Exception):

@@ -224,6 +224,9 @@ def labels_for(controllers: list[str], overrides: dict[str, dict[str, str]], pap
     labels = {c: (c, overrides.get(c, {})) for c in controllers}
     if paper_fsmc:
         labels["fsmc-paper"] = ("fsmc", {**overrides.get("fsmc", {}), **paper_law_overrides(controllers_config())})
+    for law, gains in labels.values():   # a bad override is refused here, before any task starts
+        if gains:
+            with_overrides(controllers_config(), law, gains)
     return labels
 
 

@@ -147,6 +147,16 @@ def test_the_benchmark_refuses_a_case_outside_the_ranges_in_one_line():
         "paper_benchmark: error: --case: dt_ms: expected a control period in [1, 10] ms, got 12"]
 
 
+def test_the_benchmark_refuses_a_gain_outside_its_range_in_one_line_before_running():
+    proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", "--case", "dt=5ms", "--controllers", "fsmc",
+                           "--set", "fsmc.sdot_range_radps2=1e12", "--no-write"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "paper_benchmark: error: --set: fsmc.sdot_range_radps2: expected a positive normalisation range of ṡ "
+        "in (0, 1e+06] rad/s², got 1000000000000.0"]
+
+
 # --- the polyline path ----------------------------------------------------------------------------------
 def test_a_polyline_is_c2_its_derivatives_match_finite_differences_and_it_passes_its_sides():
     path = TaskPath(from_mapping(PathConfig, RECT, "test"))

@@ -64,3 +64,11 @@ def test_an_unreachable_scheduler_is_a_sweep_error_naming_it(monkeypatch):
 def test_workers_below_one_are_refused():
     with pytest.raises(sweep.SweepError, match="--workers: expected at least 1, got 0"):
         sweep.Sweep(workers=0)
+
+
+def test_a_config_error_in_a_worker_reaches_the_caller_as_itself():
+    """A task whose gains are refused in a worker process: the ConfigError, naming the key, not a broken pool."""
+    from fivebar_rt.config import ConfigError
+    bad = [(CASES[0], "fsmc", "fsmc", {"sdot_range_radps2": "1e12"}), TASKS[0]]
+    with pytest.raises(ConfigError, match=r"sdot_range_radps2: expected .*\(0, 1e\+06\]"):
+        sweep.run(matrix.run_task, bad, workers=2, progress=False)

@@ -78,8 +78,8 @@ class SlidingGains:
     # true: away from the path the estimate is fitted by least squares to the torque sent and the motion it
     # gave (control/adapt.py ApproachFit), and takes the fit as the law comes within model_learn_error_rad
     approach_fit: bool = False
-    # true: the switching torque is M̂·M⁻¹ (M the model's robot) times the law's, so the s-loop's bandwidth stays
-    # the model's when the estimate finds a heavier robot (a tool) instead of falling as K/M̂
+    # true: the switching torque is the law's times how much heavier M̂ is than the model's robot in every
+    # direction (at least 1), so the s-loop keeps the model's bandwidth with a tool instead of falling as K/M̂
     mass_scaled_switching: bool = False
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
@@ -170,7 +170,7 @@ class _SlidingBase:
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)
-        self.m11 = self.m12 = self.m22 = 0.0   # this cycle's M̂ (the fuzzy law's normalised ṡ, mass_scaled_switching)
+        self.m11 = self.m12 = self.m22 = 0.0   # this cycle's M̂ (the normalised ṡ, mass_scaled_switching)
         self.switch2 = self.switch5 = 0.0   # the switching torques in flight (as the limit left them)
         self.residual_sdot2 = self.residual_sdot5 = self.switch_lp2 = self.switch_lp5 = 0.0   # model_residual_hz's
         if self.estimate is not None:

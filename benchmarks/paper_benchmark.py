@@ -292,9 +292,10 @@ def write_doc(results, controllers, table, checks, speeds, wall, where, load):
         "- Until issue 12, Ṡ ≤ 200 rad/s² amplified the noise of ṡ into torque (median TV ×1.8, and limit cycles at "
         "5 ms), so Ṡ stayed at 3000 rad/s² and |ṡ/Ṡ| under 1 % of its range: in effect the rule table's ṡ = 0 "
         "row. Since, `sdot_rate_scale` c normalises ṡ per axis by the reaching rate c·k_f/M_ii(q) (docs/fuzzy.md). "
-        "With the estimate learning on the residual torque (`model_residual_hz`, docs/model.md), S = 2.5 and c = 4: "
-        "with ṡ removed the worst approach here is 0.590 s instead of 0.395, the worst RMS 0.238 mm instead of "
-        "0.217 (with `hold_model` and `reference_preview`); the price is the torque variation (FSMC/SMC median 1.28 above).",
+        "With the estimate, the approach fit and the mass-scaled switching (docs/model.md), S = 2.5 and c = 4: "
+        "with ṡ removed the worst approach here is 0.390 s instead of 0.402, the worst RMS 0.103 mm instead of "
+        "0.095, and the torque variation 15 % lower (FSMC/SMC median 1.27 above); over both matrices ṡ does not "
+        "pay at issue 12's limits (docs/fuzzy.md).",
         "- Payload up to 2 kg (issue 12 §3): the bound is 2.5 kg, and the payload estimate takes a normalised "
         "gradient step γ·dt·sᵀY/(1 + |Y|²/Y₀²) (γ = 150, Y₀ = 1 N·m/kg: the plain γ = 50's rate on the 2× paths, "
         "3× it on slow ones) and learns only on the path (docs/model.md).",

@@ -137,8 +137,8 @@ def test_the_law_takes_the_fit_at_the_path_and_then_waits_before_its_gradient(la
 
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
 def test_with_both_options_a_heavy_tool_is_within_1_mm_in_half_the_time(law):
-    """The heavy line: 1.77 s (FSMC) and 1.68 s (SMC) to stay within 1 mm without the options, 0.61 and 0.62 s
-    with both; the error over the second half falls too (0.22 → 0.03 mm, FSMC)."""
+    """The heavy line: 1.77 s (FSMC) and 1.68 s (SMC) to stay within 1 mm without the options, 0.62 and 0.64 s
+    with both; the error over the second half falls too (0.22 → 0.017 mm, FSMC; 0.13 → 0.018, SMC)."""
     scenario = load_scenario(HEAVY_LINE)
     runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, SHIPPED if on else with_overrides(SHIPPED, law, BOTH_OFF),
                                           scenario, law).data) for on in (False, True)}

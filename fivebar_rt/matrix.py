@@ -221,12 +221,13 @@ def labels_for(controllers: list[str], overrides: dict[str, dict[str, str]], pap
     for c in controllers:
         if c not in CONTROLLER_NAMES:
             raise ConfigError("--controllers", c, f"unknown controller (expected one of: {', '.join(CONTROLLER_NAMES)})")
+    shipped = controllers_config()
     labels = {c: (c, overrides.get(c, {})) for c in controllers}
     if paper_fsmc:
-        labels["fsmc-paper"] = ("fsmc", {**overrides.get("fsmc", {}), **paper_law_overrides(controllers_config())})
+        labels["fsmc-paper"] = ("fsmc", {**overrides.get("fsmc", {}), **paper_law_overrides(shipped)})
     for law, gains in labels.values():   # a bad override is refused here, before any task starts
         if gains:
-            with_overrides(controllers_config(), law, gains)
+            with_overrides(shipped, law, gains)
     return labels
 
 

@@ -143,7 +143,7 @@ class _SlidingBase:
         estimate = self.estimate
         self.model_mass = estimate.model_mass if gains.mass_scaled_switching and estimate is not None else None
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
-        self.fit = ApproachFit(self.estimate, dt) if gains.approach_fit and self.estimate is not None else None
+        self.fit = ApproachFit(estimate, dt) if gains.approach_fit and estimate is not None else None
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None

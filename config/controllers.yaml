@@ -33,6 +33,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
   reference_preview: true        # the two above read the planned reference ahead: 5 mm corner at 10 ms 0.58 → 0.33 mm (docs/model.md)
+  observer_hold_mean: true       # the speed observer carries the mean reference acceleration of the period just past: worst RMS 0.371 → 0.327 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)
 
 fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
@@ -61,4 +62,5 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
   reference_preview: true        # the two above read the planned reference ahead: 5 mm corner at 10 ms 0.58 → 0.33 mm (docs/model.md)
+  observer_hold_mean: true       # the speed observer carries the mean reference acceleration of the period just past: worst RMS 0.371 → 0.327 mm (docs/model.md)
   stable_rate_hz: [100.0, 4000.0]   # loop rates these gains track at (benchmarks/bench_rates.py, docs/control-rates.md)

@@ -40,6 +40,11 @@ class ControlStep:
         # a law with `reference_preview` also reads the plan one and two periods on (two more lookups a cycle)
         self._preview = controller.reference_ahead if getattr(controller, "reference_preview", False) else None
         self.next_ref, self.after_ref = JointReference(), JointReference()
+        # a law with `observer_hold_mean`: the observers carry the reference's mean acceleration over the
+        # period since the last sample, the one the torque held over it was computed for (at 10 ms on a 2.1×
+        # lemniscate the sample's leaves the speed 16 mrad/s behind where the acceleration turns)
+        self._hold_mean = getattr(controller, "observer_hold_mean", False)
+        self.last_a2 = self.last_a5 = math.nan   # the last sample's reference acceleration (NaN: none yet)
         self.nonfinite_reference = self.ref   # the reference a not-finite cycle read a NaN or ±inf in
         self.x = self.y = 0.0
         self.saturated = 0
@@ -65,6 +70,7 @@ class ControlStep:
         self.observer2.reset()
         self.observer5.reset()
         self.assembly.reset()
+        self.last_a2 = self.last_a5 = math.nan
 
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
@@ -85,8 +91,14 @@ class ControlStep:
             self._preview(one, two)
         state = self.state
         state.th2, state.th5 = th2, th5
-        state.w2 = self._observe2(th2, ref.a2)
-        state.w5 = self._observe5(th5, ref.a5)
+        a2, a5 = ref.a2, ref.a5
+        if self._hold_mean:
+            last2, last5 = self.last_a2, self.last_a5
+            self.last_a2, self.last_a5 = a2, a5
+            if last2 == last2:   # not NaN: a sample before this one
+                a2, a5 = 0.5 * (a2 + last2), 0.5 * (a5 + last5)
+        state.w2 = self._observe2(th2, a2)
+        state.w5 = self._observe5(th5, a5)
         links = state.links = self._links(th2, th5)
         self.x, self.y = links.px, links.py
         out = self._law(state, ref, self.out)

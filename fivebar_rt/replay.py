@@ -479,6 +479,7 @@ class _LoggedTorques:
         self.name = getattr(inner, "name", "")
         self.update, self.reset = inner.update, inner.reset
         self.reference_preview = getattr(inner, "reference_preview", False)
+        self.observer_hold_mean = getattr(inner, "observer_hold_mean", False)
         if self.reference_preview:
             self.reference_ahead = inner.reference_ahead
 

@@ -244,11 +244,53 @@ def test_reference_preview_cuts_the_5_mm_corner_error_at_10_ms(law):
     assert runs[True].converged_rms_mm < 0.5, runs
 
 
+@pytest.mark.parametrize("law", CONTROLLER_NAMES)
+def test_observer_hold_mean_tracks_the_motion_a_held_torque_gives_without_a_lag(law):
+    """A torque held over a period, computed for the reference's mean acceleration over it, gives that
+    constant acceleration. The observer fed that mean follows such a motion exactly; fed the sample's
+    acceleration (option off) it lags wherever the acceleration turns: by up to 11 mrad/s on the 2.1×
+    lemniscate at 10 ms."""
+    robot = FiveBar(ROBOT.robot)
+    dt = 0.01
+    trajectory = joint_trajectory(robot, TaskPath(load_scenario(LEMNISCATE_10MS).path), dt)
+    refs = [trajectory.reference(k * dt, JointReference()) for k in range(300)]
+    th, w = [refs[0].th2], [refs[0].w2]
+    for k in range(1, len(refs)):
+        mean_a = 0.5 * (refs[k - 1].a2 + refs[k].a2)
+        th.append(th[-1] + dt * w[-1] + 0.5 * dt * dt * mean_a)
+        w.append(w[-1] + dt * mean_a)
+    errors = {}
+    for on in (False, True):
+        controllers = predictor(SHIPPED, law != "ctc", **{law: {"observer_hold_mean": on}})
+        step = ControlStep(robot, build_controller(law, robot, controllers, dt), trajectory, dt,
+                           SHIPPED.estimator.velocity_bandwidth_hz, ROBOT.motors.torque_limit_nm)
+        assert step._hold_mean is on
+        speeds = [step.compute(k * dt, th[k], refs[k].th5) and step.state.w2 for k in range(len(refs))]
+        errors[on] = np.abs(np.array(speeds[50:]) - np.array(w[50:])).max()   # past the start from rest
+    assert errors[True] < 1e-9, errors
+    assert errors[False] > 5e-3, errors   # rad/s: the lag the option removes
+
+
+LEMNISCATE_10MS_PLANT = LEMNISCATE_10MS + ",payload=0.1kg,mass=1.35x,inertia=1.25x,coulomb=0.13Nm,viscous=0.018Nms"
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_observer_hold_mean_cuts_the_10_ms_lemniscate_error(law):
+    """The extended matrix's worst case for both sliding laws before the option (0.37 mm RMS over the
+    second half): on, FSMC 0.371 → 0.327 mm, SMC 0.372 → 0.319, and the largest error falls with it."""
+    scenario = load_scenario(LEMNISCATE_10MS_PLANT)
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"observer_hold_mean": on}}),
+                                          scenario, law).data) for on in (False, True)}
+    assert runs[True].converged_rms_mm < 0.92 * runs[False].converged_rms_mm, runs
+    assert runs[True].converged_max_mm < 0.97 * runs[False].converged_max_mm, runs
+
+
 SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
 
 
-@pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview")])
+@pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
+                                            ("0b71133", "observer_hold_mean")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")

@@ -20,6 +20,7 @@ class CTCGains:
     lambda_per_s: float = required(Range(0.0, 500.0, "1/s", low_open=True), "a positive bandwidth")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
+    observer_hold_mean: bool = False      # the speed observer carries that period's mean acceleration (cycle.py)
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
@@ -30,6 +31,7 @@ class ComputedTorque:
         self.robot, self.gains, self.dt = robot, gains, dt
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
+        self.observer_hold_mean = gains.observer_hold_mean
         lam = gains.lambda_per_s
         self.kd, self.kp = 2.0 * lam, lam * lam      # critically damped error dynamics
         self.mass_and_bias = robot.mass_and_bias_at

@@ -89,6 +89,9 @@ class SlidingGains:
     # delay_compensation's reference one period on and hold_feedforward's mean acceleration read from the
     # planned trajectory (the control step passes it: `reference_ahead`) instead of extrapolated from the sample
     reference_preview: bool = False
+    # true: the speed observer carries the reference's mean acceleration over the period just past (what the
+    # torque held over it was computed for) instead of the sample's (control step; docs/model.md)
+    observer_hold_mean: bool = False
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
 
@@ -148,6 +151,7 @@ class _SlidingBase:
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
         self.reference_preview = gains.reference_preview
+        self.observer_hold_mean = gains.observer_hold_mean
         self.planned: tuple[JointReference, JointReference] | None = None
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0

@@ -251,14 +251,19 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
         # A 20 ms gap in one drive's TPDOs is a fault the daemon must act on, and a host stall of the
         # bridge or the drives' process makes one: such a run must end in that safe stop, and a
         # further run (the drives stay calibrated: same process, no power cycle) must then track.
-        # A loaded CI host once stalled three runs in a row: up to ten, each bounded by its duration.
+        # A loaded CI host once stalled three runs in a row: up to ten, each bounded by its duration. A stall
+        # shorter than the TPDO bound leaves the loop a few cycles of late feedback instead (on CI: the TPDO
+        # wait's p99 5.1 ms against its 4.5 ms), two periods of delay where the law predicts one, and the guard
+        # stops that run on its following error: the same safe stop, of the motion class.
+        stall_stops = {FaultClass.COMMUNICATION: "stopping: TPDO_MISSING",
+                       FaultClass.MOTION: "stopping: FOLLOWING_ERROR"}
         for _attempt in range(10):
             daemon = _start("run", "--config", str(config), "--bus", bus, "--duration", "2")
             out, err = daemon.communicate(timeout=60)
             if daemon.returncode == 0:
                 break
-            assert daemon.returncode == FaultClass.COMMUNICATION == 11, out + err
-            assert "stopping: TPDO_MISSING" in err and "Traceback" not in err
+            assert daemon.returncode in stall_stops, out + err
+            assert stall_stops[daemon.returncode] in err and "Traceback" not in err, out + err
         assert daemon.returncode == 0, out + err
         assert "stopped: duration reached (exit code 0)" in out
         assert float(out.split("tracked ")[1].split(" s")[0]) >= 2.0 - 1e-9

@@ -220,11 +220,13 @@ def test_daemon_and_simdrive_as_two_processes_over_can_remote(tmp_path):
     profile = patient_profile(CONFIG_DIR.parent / "drivers" / "delta_asda" / "profile.yaml", tmp_path)
     # Both processes read the same config, so the simulated plant steps the daemon's period per SYNC.
     config = daemon_config_copy(
-        tmp_path, ("rate_hz: 1000.0", "rate_hz: 200.0"), ("overrun_streak: 5", "overrun_streak: 10000"),
+        # 100 Hz (the lowest rate the gains hold): at 200 Hz two fresh-clone CI runs on a slow host starved the
+        # daemon (wake p99 2.5–5.5 ms, TPDO wait p99 5.1–6.5 ms against a 4.5 ms wait) into following-error stops
+        tmp_path, ("rate_hz: 1000.0", "rate_hz: 100.0"), ("overrun_streak: 5", "overrun_streak: 10000"),
         (f"drive_profile: {CONFIG_DIR.parent / 'drivers'}/delta_asda/profile.yaml", f"drive_profile: {profile}"),
         # the bridge adds ms-long stalls on a loaded 2-core machine; loss detection is tested above
-        ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 4"),   # the bound in time, 20 ms at 200 Hz
-        # the bridge's round trip (median 2.4–2.9 ms under load) against 0.6 × 5 ms: most of the wait in one
+        ("tpdo_missing_cycles: 3", "tpdo_missing_cycles: 2"),   # the bound in time, 20 ms at 100 Hz
+        # the bridge's round trip (median 2.4–2.9 ms under load) against 0.6 × 10 ms: most of the wait in one
         # TPDO; a TPDO later than the wait is stale data, so the bridge needs the longer wait
         ("tpdo_wait_fraction: 0.6", "tpdo_wait_fraction: 0.9"),
         ("socket: /run/fivebar_rt/control.sock", "socket: null"),

@@ -29,6 +29,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
+  approach_decel_radps2: 12.0    # and no faster than the speed this deceleration stops from: a heavy tool brakes in time (gain_search.py: SMC's best 11.9; docs/model.md)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)
@@ -58,6 +59,7 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model: with both, 40 → 3 cases miss a target (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed
+  approach_decel_radps2: 20.0    # and no faster than the speed this deceleration stops from: 1.8 kg line 1.18 → 0.99 s, paper matrix's slowest 13 cm start 0.401 → 0.375 s (docs/model.md)
   delay_compensation: true       # control the state one period on: holds 100 Hz (docs/control-rates.md)
   hold_feedforward: true         # the reference's mean acceleration over the period the torque acts
   hold_model: true               # and M̂, ĥ at that period's middle, near the path: 10 ms lemniscate 0.85 → 0.28 mm (docs/model.md)

@@ -24,7 +24,7 @@ from math import sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
-from .adapt import FIT_MIN_ROWS, ApproachFit, BaseParameterEstimate
+from .adapt import ApproachFit, BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
 from .predict import HoldAcceleration, HoldModel, ahead
@@ -82,6 +82,10 @@ class SlidingGains:
     # direction (at least 1), so the s-loop keeps the model's bandwidth with a tool instead of falling as K/M̂
     mass_scaled_switching: bool = False
     approach_speed_radps: float = checked(0.0, _APPROACH, "a speed (0 = the paper's surface)")
+    # > 0 (with an approach speed): far off, the approach surface's speed is at most √(2a|e|), the speed the
+    # motors can brake from at this deceleration, so a heavy tool is not carried past the surface by a
+    # clipped braking torque (0 = the approach speed alone)
+    approach_decel_radps2: float = checked(0.0, Range(0.0, 1e4, "rad/s²"), "a deceleration (0 = off)")
     friction_adaptation: float = checked(0.0, _ADAPT, "an adaptation gain (0 = off)")
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
@@ -155,6 +159,7 @@ class _SlidingBase:
         self.planned: tuple[JointReference, JointReference] | None = None
         self.error_band = self.speed / self.lam if self.speed else math.inf
         self.approach_gain = self.lam / self.speed if self.speed else 0.0
+        self.brake_2a = 2.0 * gains.approach_decel_radps2
         self.learn_band = gains.model_learn_error_rad
         self.residual_alpha = (_low_pass_alpha(min(gains.model_residual_hz, 0.05 / dt), dt)
                                if self.estimate is not None else 0.0)
@@ -249,14 +254,29 @@ class _SlidingBase:
             self.near_path = near = -eb < e2 < eb and -eb < e5 < eb
             if not near:
                 fit.observe(state.th2, state.th5, state.links, self.acting2, self.acting5)
-            elif fit.rows >= FIT_MIN_ROWS:   # the fit lands next cycle: what would learn now, waits already
+            elif fit.k:
+                # an approach ended: its transient is in the residual's filters whether or not it gave enough
+                # rows to fit (a short one at 10 ms gave 16, and the gradient took the mass at P to its bound)
                 self.holdoff = self.fit_holdoff
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain
             z2, z5 = tanh(gain * e2), tanh(gain * e5)
-            s2, s5 = ed2 + speed * z2, ed5 + speed * z5
+            g2, g5 = speed * z2, speed * z5   # the speed at which the error is to close; lam·: its slope
             lam2, lam5 = lam * (1.0 - z2 * z2), lam * (1.0 - z5 * z5)
+            two_a = self.brake_2a
+            if two_a:
+                # A servo's braking curve: no faster than √(2a|e|), from which deceleration a stops at e = 0
+                # (near the path λ|e| is below it, and the surface is the one above). Squares compared: no
+                # root on the path.
+                d2, d5 = (two_a * e2 if e2 > 0.0 else -two_a * e2), (two_a * e5 if e5 > 0.0 else -two_a * e5)
+                if d2 < g2 * g2:
+                    root = sqrt(d2)
+                    g2, lam2 = (root if e2 > 0.0 else -root), 0.5 * two_a / root
+                if d5 < g5 * g5:
+                    root = sqrt(d5)
+                    g5, lam5 = (root if e5 > 0.0 else -root), 0.5 * two_a / root
+            s2, s5 = ed2 + g2, ed5 + g5
         else:
             s2, s5 = ed2 + lam * e2, ed5 + lam * e5
             lam2 = lam5 = lam

@@ -1,0 +1,104 @@
+"""The approach's braking curve (`approach_decel_radps2`) and the gradient's wait after every approach.
+
+The surface is checked against the curve written out here in numpy, the closed loop against the same law
+without the option on the heavy tool that took longest to come within 1 mm.
+"""
+import numpy as np
+import pytest
+
+from fivebar_rt.config import CONFIG_DIR, ConfigError
+from fivebar_rt.control.base import ControlOutput, JointReference, JointState
+from fivebar_rt.control.build import build_controller, load_controllers, with_overrides
+from fivebar_rt.control.smc import FIT_HOLDOFF_S
+from fivebar_rt.model import FiveBar, load_robot_config
+from fivebar_rt.replay import tracking_metrics
+from fivebar_rt.scenario import load_scenario
+from fivebar_rt.simulate import simulate
+
+ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
+ROBOT = FiveBar(ROBOT_CONFIG.robot)
+SHIPPED = load_controllers(CONFIG_DIR / "controllers.yaml")
+# a 1.8 kg tool at 8 ms: the braking torque clipped, the law was carried past its surface, and it took
+# 1.18 s (FSMC) to stay within 1 mm
+HEAVY_LINE_8MS = ("path=line,x=206mm,y=339mm,size=65mm,angle=30deg,start=fig5,dir=75deg,dt=8ms,speed=2x,"
+                  "payload=1.8kg,mass=1.3x,inertia=1.4x,coulomb=0.06Nm,viscous=0.008Nms")
+# the surface alone: no look-ahead (it would move e), no estimate (it would learn between the calls)
+SURFACE_ONLY = {"delay_compensation": "false", "model_adaptation_per_s": "0", "approach_fit": "false",
+                "mass_scaled_switching": "false"}
+
+
+def _surface_speeds(law: str, decel: float, errors) -> np.ndarray:
+    """s on axis 2 for each joint error e at ė = 0: the speed at which the law closes e."""
+    controllers = with_overrides(SHIPPED, law, {**SURFACE_ONLY, "approach_decel_radps2": str(decel)})
+    controller = build_controller(law, ROBOT, controllers, 0.001)
+    th2, th5 = ROBOT.inverse_kinematics(0.15, 0.36)
+    ref = JointReference(th2, th5, 0.0, 0.0, 0.0, 0.0)
+    speeds = []
+    for e in errors:
+        controller.reset()
+        state = JointState(th2 + e, th5, 0.0, 0.0, ROBOT.link_state(th2 + e, th5))
+        speeds.append(controller.update(state, ref, ControlOutput()).s2)
+    return np.array(speeds)
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_far_off_the_surface_closes_no_faster_than_the_braking_curve(law):
+    """s(e, ė = 0) = sign(e)·min(v·tanh(λ|e|/v), √(2a|e|)): the approach speed, then the speed deceleration a
+    stops from at e = 0, and near the path the paper's λe (within 2a/λ² the tanh term is below the root)."""
+    gains = getattr(SHIPPED, law)
+    v, lam, a = gains.approach_speed_radps, gains.lambda_per_s, 20.0
+    errors = np.concatenate([np.linspace(-0.15, -1e-4, 40), np.linspace(1e-4, 0.15, 40)])
+    got = _surface_speeds(law, a, errors)
+    curve = np.sign(errors) * np.minimum(v * np.tanh(lam * np.abs(errors) / v), np.sqrt(2 * a * np.abs(errors)))
+    assert np.allclose(got, curve, rtol=1e-12, atol=1e-12)
+    root = np.sqrt(2 * a * np.abs(errors))
+    braked = root < v * np.tanh(lam * np.abs(errors) / v)
+    assert braked.sum() > 20 and not np.any(braked[np.abs(errors) < 2 * a / lam**2])   # far off only
+    assert np.allclose(np.abs(got[braked]), root[braked], rtol=1e-12)
+    off = _surface_speeds(law, 0.0, errors)
+    assert np.allclose(off, v * np.tanh(lam * errors / v), rtol=1e-12, atol=1e-12)
+    assert np.array_equal(got[~braked], off[~braked])   # near the path: the surface without the curve, bit for bit
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_a_heavy_tool_braked_in_time_is_within_1_mm_sooner(law):
+    """The 1.8 kg line at 8 ms: FSMC 1.184 → 0.992 s to stay within 1 mm with the shipped braking curve, SMC
+    1.336 → 1.048 s; the approach clips less torque."""
+    scenario = load_scenario(HEAVY_LINE_8MS)
+    runs = {}
+    for decel in (0.0, getattr(SHIPPED, law).approach_decel_radps2):
+        data = simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"approach_decel_radps2": str(decel)}),
+                        scenario, law).data
+        runs[decel] = (tracking_metrics(data), int(np.count_nonzero(data["saturated"])))
+    (off, clipped_off), (on, clipped_on) = runs.values()
+    assert on.time_to_1mm_s < 0.88 * off.time_to_1mm_s, runs
+    assert clipped_on < clipped_off, runs
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_the_gradient_waits_after_an_approach_too_short_to_fit(law):
+    """Eight cycles off the path give the fit no row to take: the estimate stays the model's, and its gradient
+    still waits FIT_HOLDOFF_S of the cycles it could learn in once the law is back (the approach's transient is in
+    the residual's filters either way), then learns."""
+    dt = 0.001
+    controller = build_controller(law, ROBOT, SHIPPED, dt)
+    th2, th5 = ROBOT.inverse_kinematics(0.15, 0.36)
+    ref = JointReference(th2, th5, 0.3, -0.2, 2.0, -1.5)   # a moving reference: the regressor is not 0
+    nominal = list(controller.estimate.beta)
+    betas = []
+    for k in range(8 + 3 * round(FIT_HOLDOFF_S / dt)):
+        e = 0.2 if k < 8 else 2e-4   # off the path, then on it with a small error the gradient learns on
+        state = JointState(th2 + e, th5, ref.w2, ref.w5, ROBOT.link_state(th2 + e, th5))
+        out = controller.update(state, ref, ControlOutput())
+        controller.torque_applied(out.tau2, out.tau5)
+        betas.append(list(controller.estimate.beta))
+    assert controller.fit.rows == 0 and betas[8] == nominal
+    first_step = next(k for k, beta in enumerate(betas) if beta != nominal)
+    assert first_step >= 8 + round(FIT_HOLDOFF_S / dt), first_step
+    assert first_step < 8 + 3 * round(FIT_HOLDOFF_S / dt)
+
+
+def test_the_deceleration_is_a_config_key_with_a_range():
+    assert SHIPPED.fsmc.approach_decel_radps2 > 0 and SHIPPED.smc.approach_decel_radps2 > 0
+    with pytest.raises(ConfigError, match="approach_decel_radps2"):
+        with_overrides(SHIPPED, "smc", {"approach_decel_radps2": "-5"})

@@ -102,3 +102,37 @@ def test_the_deceleration_is_a_config_key_with_a_range():
     assert SHIPPED.fsmc.approach_decel_radps2 > 0 and SHIPPED.smc.approach_decel_radps2 > 0
     with pytest.raises(ConfigError, match="approach_decel_radps2"):
         with_overrides(SHIPPED, "smc", {"approach_decel_radps2": "-5"})
+
+
+# --- hold_friction: the Coulomb friction's mean over the period the torque acts ---------------------------
+LEMNISCATE_10MS_COULOMB = ("path=lemniscate,x=186mm,y=337mm,size=53mm,aspect=1.15,dt=10ms,speed=2.1x,payload=0.1kg,"
+                           "mass=1.35x,inertia=1.25x,coulomb=0.13Nm,viscous=0.018Nms")
+
+
+@pytest.mark.parametrize("start, end", [(-0.3, 0.2), (0.01, -0.04), (0.5, 0.7), (-2.0, -1.0), (0.02, 0.02 + 1e-6),
+                                        (-40.0, 35.0), (1e-3, 2e-3)])
+def test_the_mean_friction_sign_is_the_integral_of_tanh_over_the_period(start, end):
+    """_mean_tanh against the trapezoidal mean of tanh(w/ε) on a fine grid of the ramp (numpy)."""
+    from fivebar_rt.control.smc import FRICTION_SMOOTHING_RADPS as eps
+    from fivebar_rt.control.smc import _mean_tanh
+    w = np.linspace(start, end, 200_001)
+    y = np.tanh(w / eps)
+    want = np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(w)) / (end - start)
+    assert _mean_tanh(start, end, eps) == pytest.approx(want, abs=1e-8)
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_the_held_friction_makes_the_10_ms_lemniscate_with_coulomb_friction_converge(law):
+    """0.13 N·m Coulomb friction, 10 ms, 2.1×: the friction's sign taken at the speed the torque starts at misses
+    each reversal by up to a period. FSMC 1.12 → 0.81 mm max over the second half, SMC 1.14 → 0.83."""
+    scenario = load_scenario(LEMNISCATE_10MS_COULOMB)
+    runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"hold_friction": str(on).lower()}),
+                                          scenario, law).data) for on in (False, True)}
+    assert runs[True].converged_max_mm < 0.9 < 1.0 < runs[False].converged_max_mm, runs
+    assert runs[True].converged_rms_mm < 0.93 * runs[False].converged_rms_mm, runs
+
+
+def test_hold_friction_is_a_config_key_that_takes_a_boolean():
+    assert SHIPPED.fsmc.hold_friction is True and SHIPPED.smc.hold_friction is False   # (SMC: docs/model.md)
+    with pytest.raises(ConfigError, match="hold_friction"):
+        with_overrides(SHIPPED, "fsmc", {"hold_friction": "sometimes"})

@@ -290,7 +290,8 @@ SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-p
 
 
 @pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
-                                            ("0b71133", "observer_hold_mean")])
+                                            ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
+                                            ("fe9ccdf", "hold_friction")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from math import sqrt, tanh
+from math import exp, log1p, sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
@@ -90,6 +90,9 @@ class SlidingGains:
     delay_compensation: bool = False      # control the state one period on (control/predict.py)
     hold_feedforward: bool = False        # feed forward the reference's mean acceleration over the torque's period
     hold_model: bool = False              # and M̂, ĥ at that period's middle, near the path (control/predict.py)
+    # true: the Coulomb friction fed forward is its mean over that period, the speed moving from where it is as
+    # the torque starts acting with the held acceleration (a reversal within the period is then half in it)
+    hold_friction: bool = False
     # delay_compensation's reference one period on and hold_feedforward's mean acceleration read from the
     # planned trajectory (the control step passes it: `reference_ahead`) instead of extrapolated from the sample
     reference_preview: bool = False
@@ -113,6 +116,16 @@ class FSMCGains(SlidingGains):
                                         "a positive normalisation range of ṡ")
     # > 0: Ṡ per axis and pose = this × k_f/M_ii(q), the rate the full fuzzy output gives s (0: Ṡ fixed)
     sdot_rate_scale: float = checked(0.0, Range(0.0, 100.0), "a scale of the reaching rate k_f/M (0 = off)")
+
+
+def _mean_tanh(start: float, end: float, eps: float) -> float:
+    """The mean of tanh(w/eps) as w runs linearly from start to end: eps·Δ ln cosh(w/eps) / Δw."""
+    span = end - start
+    if -1e-3 * eps < span < 1e-3 * eps:   # (the difference would cancel; the midpoint is within span²)
+        return tanh(0.5 * (start + end) / eps)
+    a, b = abs(start / eps), abs(end / eps)
+    # ln cosh x = |x| + ln(1 + e^(−2|x|)) − ln 2, which does not overflow
+    return eps * (b + log1p(exp(-2.0 * b)) - a - log1p(exp(-2.0 * a))) / span
 
 
 def _low_pass_alpha(cutoff_hz: float, dt: float) -> float:
@@ -154,6 +167,7 @@ class _SlidingBase:
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
+        self.hold_friction = gains.hold_friction
         self.reference_preview = gains.reference_preview
         self.observer_hold_mean = gains.observer_hold_mean
         self.planned: tuple[JointReference, JointReference] | None = None
@@ -309,6 +323,10 @@ class _SlidingBase:
                 (one, two), dt = planned, self.dt
                 a2, a5 = (two.w2 - one.w2) / dt, (two.w5 - one.w5) / dt
         v2, v5 = a2 - lam2 * ed2, a5 - lam5 * ed5
+        if self.hold_friction:   # the speeds over the period the torque acts (the predicted ones start it)
+            dt = self.dt
+            start2, start5 = (w2, w5) if self.predict else (w2 + dt * a2, w5 + dt * a5)
+            end2, end5 = start2 + dt * a2, start5 + dt * a5
         p2 = p5 = 0.0
         if self.adaptive:
             # Adapt only inside the boundary layer (outside it the law is still reaching) and with
@@ -343,7 +361,11 @@ class _SlidingBase:
                 # Coulomb friction at the measured speed (friction opposes the actual motion, which on
                 # the approach is not the reference's). The estimate, the smallest term, learns only
                 # on the path: the approach's accelerations leave residuals in s it would take for friction.
-                r2, r5 = tanh(w2 / FRICTION_SMOOTHING_RADPS), tanh(w5 / FRICTION_SMOOTHING_RADPS)
+                if self.hold_friction:
+                    r2 = _mean_tanh(start2, end2, FRICTION_SMOOTHING_RADPS)
+                    r5 = _mean_tanh(start5, end5, FRICTION_SMOOTHING_RADPS)
+                else:
+                    r2, r5 = tanh(w2 / FRICTION_SMOOTHING_RADPS), tanh(w5 / FRICTION_SMOOTHING_RADPS)
                 c2, c5 = self.coulomb2, self.coulomb5
                 # (with an approach fit, only within the learning band: the fit's friction is nearer than what
                 # the end of an approach teaches, which took 0.04 N·m to 0.7)
@@ -357,8 +379,12 @@ class _SlidingBase:
         f = self.friction
         if f is not None:
             (fv2, fv5), (fc2, fc5), eps = f.viscous_nms, f.coulomb_nm, f.coulomb_smoothing_radps
-            p2 += fv2 * w2 + fc2 * tanh(w2 / eps)
-            p5 += fv5 * w5 + fc5 * tanh(w5 / eps)
+            if self.hold_friction:
+                p2 += fv2 * w2 + fc2 * _mean_tanh(start2, end2, eps)
+                p5 += fv5 * w5 + fc5 * _mean_tanh(start5, end5, eps)
+            else:
+                p2 += fv2 * w2 + fc2 * tanh(w2 / eps)
+                p5 += fv5 * w5 + fc5 * tanh(w5 / eps)
         if self.dob_alpha:
             if self.prev_w2 is not None:
                 # What neither the model nor the estimates explain.

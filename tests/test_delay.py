@@ -289,17 +289,24 @@ SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-p
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
 
 
-@pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
-                                            ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
-                                            ("fe9ccdf", "hold_friction")])
-def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
+ALL_CHANGE = (True, True, True)
+
+
+# which of SHIPPED_CASES the shipped gains change: the braking curve acts on an approach (the fig4 start has
+# none), and only FSMC ships hold_friction
+@pytest.mark.parametrize("before, option, changes", [("5dc05ac", "hold_model", ALL_CHANGE),
+                                                     ("4189f62", "reference_preview", ALL_CHANGE),
+                                                     ("0b71133", "observer_hold_mean", ALL_CHANGE),
+                                                     ("4c6b5a6", "approach_decel_radps2", (True, True, False)),
+                                                     ("fe9ccdf", "hold_friction", (False, True, False))])
+def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option, changes):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")
     old = torque_digests(tree, tree / "config", SHIPPED_CASES, tmp_path)
     new = torque_digests(REPO, tree / "config", SHIPPED_CASES, tmp_path)
     assert len(old) == len(SHIPPED_CASES) and old == new
     on = torque_digests(REPO, CONFIG_DIR, SHIPPED_CASES, tmp_path)   # ... and the shipped gains change them
-    assert all(a != b for a, b in zip(on, new))
+    assert tuple(a != b for a, b in zip(on, new)) == changes
 
 
 # --- §6: a rate the gains cannot hold is refused ----------------------------------------------

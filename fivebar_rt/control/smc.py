@@ -14,7 +14,8 @@ error in proportion to what the model does not know, and its gain cannot grow
 without limit-cycling at 5 ms. Issue 12 added the adaptive base parameters
 (control/adapt.py: the model itself learned, every mass property), the one-step
 predictor and the hold feed-forward (control/predict.py), the approach fit that gives the
-estimate its start, and a switching term scaled by how much heavier the estimated robot is.
+estimate its start, a switching term scaled by how much heavier the estimated robot is, a
+braking curve on the approach surface, and the Coulomb friction's mean over the torque's period.
 """
 from __future__ import annotations
 
@@ -276,7 +277,7 @@ class _SlidingBase:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain
             z2, z5 = tanh(gain * e2), tanh(gain * e5)
-            g2, g5 = speed * z2, speed * z5   # the speed at which the error is to close; lam·: its slope
+            g2, g5 = speed * z2, speed * z5   # the closing speed the surface asks for (lam2, lam5: its slope in e)
             lam2, lam5 = lam * (1.0 - z2 * z2), lam * (1.0 - z5 * z5)
             two_a = self.brake_2a
             if two_a:

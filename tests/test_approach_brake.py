@@ -81,7 +81,7 @@ def test_the_gradient_waits_after_an_approach_too_short_to_fit(law):
     still waits FIT_HOLDOFF_S of the cycles it could learn in once the law is back (the approach's transient is in
     the residual's filters either way), then learns."""
     dt = 0.001
-    controller = build_controller(law, ROBOT, SHIPPED, dt)
+    controller = build_controller(law, ROBOT, with_overrides(SHIPPED, law, {"start_wait": "false"}), dt)
     th2, th5 = ROBOT.inverse_kinematics(0.15, 0.36)
     ref = JointReference(th2, th5, 0.3, -0.2, 2.0, -1.5)   # a moving reference: the regressor is not 0
     nominal = list(controller.estimate.beta)
@@ -124,15 +124,60 @@ def test_the_mean_friction_sign_is_the_integral_of_tanh_over_the_period(start, e
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
 def test_the_held_friction_makes_the_10_ms_lemniscate_with_coulomb_friction_converge(law):
     """0.13 N·m Coulomb friction, 10 ms, 2.1×: the friction's sign taken at the speed the torque starts at misses
-    each reversal by up to a period. FSMC 1.12 → 0.81 mm max over the second half, SMC 1.14 → 0.83."""
+    each reversal by up to a period. FSMC 1.12 → 0.81 mm max over the second half, SMC 1.14 → 0.83 (without the
+    start wait, which moves both: this is the friction's own effect)."""
     scenario = load_scenario(LEMNISCATE_10MS_COULOMB)
-    runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"hold_friction": str(on).lower()}),
+    runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"hold_friction": str(on).lower(),
+                                                                                     "start_wait": "false"}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_max_mm < 0.9 < 1.0 < runs[False].converged_max_mm, runs
     assert runs[True].converged_rms_mm < 0.93 * runs[False].converged_rms_mm, runs
 
 
-def test_hold_friction_is_a_config_key_that_takes_a_boolean():
-    assert SHIPPED.fsmc.hold_friction is True and SHIPPED.smc.hold_friction is False   # (SMC: docs/model.md)
-    with pytest.raises(ConfigError, match="hold_friction"):
-        with_overrides(SHIPPED, "fsmc", {"hold_friction": "sometimes"})
+# --- start_wait: a run's start counts as an approach's end ---------------------------------------------
+# both start at rest on a moving reference: on the path (e ≈ 0) with s = 1.6–1.7 rad/s. The gradient learned that
+# start's transient from the first cycles, swung the mass at P between 0.5 and 3 kg, and the mass-scaled switching
+# then limit-cycled
+START_AT_REST_7MS = ("path=lemniscate,x=184mm,y=372mm,size=43mm,aspect=1.35,dt=7ms,speed=1.6x,payload=0.1kg,"
+                     "mass=0.85x,inertia=0.9x,coulomb=0.02Nm,viscous=0.016Nms")
+START_AT_REST_9MS = ("path=lemniscate,x=167mm,y=386mm,size=67mm,aspect=0.6,dt=9ms,speed=1.4x,payload=0.2kg,"
+                     "mass=1.3x,inertia=1.15x,coulomb=0.05Nm,viscous=0.012Nms")
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_the_gradient_waits_at_a_runs_start(law):
+    """From reset the estimate learns nothing for FIT_HOLDOFF_S of the cycles it could learn in (on the path, with a
+    small error), then learns; without the option it learns from the second (the first has no ṡ yet)."""
+    dt = 0.001
+    th2, th5 = ROBOT.inverse_kinematics(0.15, 0.36)
+    ref = JointReference(th2, th5, 0.3, -0.2, 2.0, -1.5)
+    first = {}
+    for wait in ("true", "false"):
+        controller = build_controller(law, ROBOT, with_overrides(SHIPPED, law, {"start_wait": wait}), dt)
+        nominal = list(controller.estimate.beta)
+        for k in range(3 * round(FIT_HOLDOFF_S / dt)):
+            state = JointState(th2 + 2e-4, th5, ref.w2, ref.w5, ROBOT.link_state(th2 + 2e-4, th5))
+            out = controller.update(state, ref, ControlOutput())
+            controller.torque_applied(out.tau2, out.tau5)
+            if list(controller.estimate.beta) != nominal:
+                first[wait] = k
+                break
+    assert first["false"] <= 1 and round(FIT_HOLDOFF_S / dt) <= first["true"] < 2 * round(FIT_HOLDOFF_S / dt), first
+
+
+@pytest.mark.parametrize("law, case", [("fsmc", START_AT_REST_7MS), ("smc", START_AT_REST_9MS)])
+def test_a_start_at_rest_on_a_moving_reference_does_not_teach_the_estimate_its_transient(law, case):
+    """Without the wait a limit cycle, the torque on the clip (FSMC at 7 ms 2.42 mm RMS, SMC at 9 ms 3.15 mm);
+    with it 0.048 and 0.049 mm."""
+    scenario = load_scenario(case)
+    runs = {w: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"start_wait": w}),
+                                         scenario, law).data) for w in ("false", "true")}
+    assert runs["true"].converged_max_mm < 0.5, runs
+    assert runs["true"].converged_rms_mm < 0.1 * runs["false"].converged_rms_mm, runs
+
+
+@pytest.mark.parametrize("key", ["hold_friction", "start_wait"])
+def test_the_new_options_are_config_keys_that_take_a_boolean(key):
+    assert getattr(SHIPPED.fsmc, key) is True and getattr(SHIPPED.smc, key) is True
+    with pytest.raises(ConfigError, match=key):
+        with_overrides(SHIPPED, "fsmc", {key: "sometimes"})

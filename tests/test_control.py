@@ -296,7 +296,8 @@ def test_estimates_freeze_while_reaching_and_while_the_torque_is_clipped(estimat
     state, ref = _state_and_ref()
     # learning on slope·s (model_residual_hz 0): the residual would see this test's jumps of s as transients
     config = _payload_on("fsmc") if estimate == "payload" else with_overrides(
-        CONTROLLERS, "fsmc", {"delay_compensation": "false", "model_learn_error_rad": "1", "model_residual_hz": "0"})
+        CONTROLLERS, "fsmc", {"delay_compensation": "false", "model_learn_error_rad": "1", "model_residual_hz": "0",
+                              "start_wait": "false"})   # (learning from the first cycle after reset)
     law = build_controller("fsmc", ROBOT, config, 0.001)
 
     def learned():

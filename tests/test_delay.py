@@ -279,7 +279,8 @@ def test_observer_hold_mean_cuts_the_10_ms_lemniscate_error(law):
     """The extended matrix's worst case for both sliding laws before the option (0.37 mm RMS over the
     second half): on, FSMC 0.371 → 0.327 mm, SMC 0.372 → 0.319, and the largest error falls with it."""
     scenario = load_scenario(LEMNISCATE_10MS_PLANT)
-    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"observer_hold_mean": on}}),
+    later = {"hold_friction": False, "start_wait": False}   # (options that came after it: its own effect)
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"observer_hold_mean": on, **later}}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_rms_mm < 0.92 * runs[False].converged_rms_mm, runs
     assert runs[True].converged_max_mm < 0.97 * runs[False].converged_max_mm, runs
@@ -289,24 +290,17 @@ SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-p
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
 
 
-ALL_CHANGE = (True, True, True)
-
-
-# which of SHIPPED_CASES the shipped gains change: the braking curve acts on an approach (the fig4 start has
-# none), and only FSMC ships hold_friction
-@pytest.mark.parametrize("before, option, changes", [("5dc05ac", "hold_model", ALL_CHANGE),
-                                                     ("4189f62", "reference_preview", ALL_CHANGE),
-                                                     ("0b71133", "observer_hold_mean", ALL_CHANGE),
-                                                     ("4c6b5a6", "approach_decel_radps2", (True, True, False)),
-                                                     ("fe9ccdf", "hold_friction", (False, True, False))])
-def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option, changes):
+@pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
+                                            ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
+                                            ("fe9ccdf", "hold_friction and start_wait")])
+def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")
     old = torque_digests(tree, tree / "config", SHIPPED_CASES, tmp_path)
     new = torque_digests(REPO, tree / "config", SHIPPED_CASES, tmp_path)
     assert len(old) == len(SHIPPED_CASES) and old == new
     on = torque_digests(REPO, CONFIG_DIR, SHIPPED_CASES, tmp_path)   # ... and the shipped gains change them
-    assert tuple(a != b for a, b in zip(on, new)) == changes
+    assert all(a != b for a, b in zip(on, new))
 
 
 # --- §6: a rate the gains cannot hold is refused ----------------------------------------------

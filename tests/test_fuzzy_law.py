@@ -180,7 +180,7 @@ def test_the_shipped_sliding_laws_keep_nothing_per_cycle(name):
             law.torque_applied(out.tau2, out.tau5)
 
     with rt.gc_frozen():
-        cycles(100)
+        cycles(300)   # past the start wait (0.1 s): every path of the step has run once
         blocks, tracked = sys.getallocatedblocks(), gc.get_count()[0]
         cycles(10_000)
         assert sys.getallocatedblocks() - blocks < 20

@@ -79,6 +79,9 @@ class SlidingGains:
     # true: away from the path the estimate is fitted by least squares to the torque sent and the motion it
     # gave (control/adapt.py ApproachFit), and takes the fit as the law comes within model_learn_error_rad
     approach_fit: bool = False
+    # true (with approach_fit): a run's start counts as an approach's end, and the gradient waits as after one (its
+    # filters start from 0; a start at rest on a moving reference is on the path with s far off the surface)
+    start_wait: bool = False
     # true: the switching torque is the law's times how much heavier M̂ is than the model's robot in every
     # direction (at least 1), so the s-loop keeps the model's bandwidth with a tool instead of falling as K/M̂
     mass_scaled_switching: bool = False
@@ -165,6 +168,7 @@ class _SlidingBase:
         self.model_mass = estimate.model_mass if gains.mass_scaled_switching and estimate is not None else None
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
         self.fit = ApproachFit(estimate, dt) if gains.approach_fit and estimate is not None else None
+        self.start_wait = gains.start_wait and self.fit is not None
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
@@ -190,7 +194,7 @@ class _SlidingBase:
         self.commanded2 = self.commanded5 = 0.0
         self.acting2 = self.acting5 = 0.0   # the torques that acted over the period up to this sample
         self.near_path = False   # (approach_fit) the last sample's joint errors were within the learning band
-        self.holdoff = 0
+        self.holdoff = self.fit_holdoff if self.start_wait else 0
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
         self.flight2 = self.flight5 = self.extra2 = self.extra5 = 0.0   # the predictor's (delay_compensation)

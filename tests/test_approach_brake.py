@@ -1,7 +1,9 @@
-"""The approach's braking curve (`approach_decel_radps2`) and the gradient's wait after every approach.
+"""Issue 12's approach and start options: the approach's braking curve (`approach_decel_radps2`), the gradient's
+wait after every approach and at a run's start (`start_wait`), and the Coulomb friction's mean over the period the
+torque acts (`hold_friction`).
 
-The surface is checked against the curve written out here in numpy, the closed loop against the same law
-without the option on the heavy tool that took longest to come within 1 mm.
+The surface is checked against the curve written out here in numpy, the friction's mean against a trapezoidal
+integral, and each closed loop against the same law without its option on the case that showed the fault.
 """
 import numpy as np
 import pytest

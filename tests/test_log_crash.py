@@ -19,8 +19,10 @@ RATE = 1000.0
 PRODUCER = textwrap.dedent("""
     import math, os, signal, struct, sys, time
     from fivebar_rt.log import CYCLE_FIELDS, LogWriter
-    # a shell's background job inherits SIGINT ignored; the daemon installs its own handler, and so does this
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # a shell's background job inherits SIGINT ignored. As the daemon's, this handler asks the loop to stop
+    # between cycles: an exception raised mid-cycle could land after a record is handed over, before it is counted
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(True))
     path, flush, progress = sys.argv[1], float(sys.argv[2]), sys.argv[3]
     w = LogWriter(path, {"test": "crash"}, {}, 1000.0, flush_interval_s=flush)
     w.start()
@@ -32,7 +34,7 @@ PRODUCER = textwrap.dedent("""
     i = 0
     start = time.monotonic()
     try:
-        while True:
+        while not stop:
             vals[0] = i
             vals[1] = i * 1e-3
             vals[2] = math.sin(i * 1e-3)

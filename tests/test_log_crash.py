@@ -92,12 +92,25 @@ class Producer:
         self.proc.wait(10)
 
 
-def _alive(pid: int) -> bool:
+def _state(pid: int) -> str | None:
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has finished
+            return f.read().rsplit(")", 1)[1].split()[0]
     except FileNotFoundError:
-        return False
+        return None
+
+
+def _alive(pid: int) -> bool:
+    return _state(pid) not in (None, "Z")  # a zombie has finished
+
+
+def _stop(pid: int, timeout=10.0) -> None:
+    """SIGSTOP, returning once the process is stopped (kill() returns before a process on another core has stopped)."""
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + timeout
+    while _state(pid) not in ("T", "t"):
+        assert time.monotonic() < deadline, f"process {pid} did not stop"
+        time.sleep(0.001)
 
 
 @pytest.fixture
@@ -125,16 +138,21 @@ def test_kill9_of_producer_and_logger_salvages_to_within_the_flush_interval(prod
     flush = 0.25
     p = producer(flush=flush)
     p.wait_for(1500)
-    os.kill(p.logger, signal.SIGKILL)
+    # stopped first, `last` is what the producer handed over by the logger's kill, however long this process
+    # stalls between the steps (killed first, the logger would leave the producer writing on until `last` is read)
+    _stop(p.proc.pid)
     last = p.last()
+    os.kill(p.logger, signal.SIGKILL)
     os.kill(p.proc.pid, signal.SIGKILL)
     p.proc.wait(10)
     log = read_log(p.path)
     rep = log.salvage
     assert not rep.finalised
-    slack = 150  # records still in the ring / the logger's poll interval, at 1 kHz
+    # records still in the ring / the logger's poll interval (150), and a logger starved for 250 ms while the
+    # producer runs on (at 1 kHz)
+    slack = 150 + 250
     assert rep.cycles >= last + 1 - flush * RATE - slack, rep.text
-    assert rep.cycles <= last + 1
+    assert rep.cycles <= last + 2  # the record in flight (stopped between write_cycle and its progress write)
     _check_prefix(log)
     assert "file not finalised: recovered" in rep.text and "up to t=" in rep.text
     assert log.config == {"test": "crash"}

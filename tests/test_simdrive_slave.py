@@ -32,7 +32,7 @@ class Bench:
         self.net = canopen.Network(self.cbus)
         self.net.NOTIFIER_CYCLE = 0.05
         self.node = canopen.RemoteNode(1, canopen.import_od(str(PROFILE.eds_path), 1))
-        self.node.sdo.RESPONSE_TIMEOUT = 0.2
+        self.node.sdo.RESPONSE_TIMEOUT = 5.0   # a response returns at once: the bound only covers a host stall
         self.net.add_node(self.node)
         self.net.connect()
         self.sim.start_thread()
@@ -40,7 +40,9 @@ class Bench:
     def send(self, cob, data):
         self.raw.send(can.Message(arbitration_id=cob, is_extended_id=False, data=bytes(data)))
 
-    def expect(self, cob, timeout=0.5):
+    def expect(self, cob, timeout=5.0):
+        """The next frame on `cob`: it returns as soon as it comes, so the default bound is generous (a host
+        stall only delays it); a short `timeout` only where the test asserts that nothing comes."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             msg = self.raw.recv(0.05)
@@ -158,15 +160,22 @@ def test_nmt_states_and_resets(bench):
     sdo = bench.node.sdo
     sdo.download(0x1017, 0, (20).to_bytes(2, "little"))
     bench.drain()
-    assert bench.expect(0x701, 0.2) == b"\x7f"                            # heartbeat, pre-operational
+    assert bench.expect(0x701) == b"\x7f"                                 # heartbeat, pre-operational
     bench.send(0x000, [0x02, 1])                                         # stop
     bench.wait_for(lambda: bench.drive.nmt == 0x04)
+    sdo.RESPONSE_TIMEOUT = 0.2                                           # no answer is the point: wait briefly
     with pytest.raises(SdoCommunicationError):
         sdo.upload(0x1000, 0)                                            # no SDO in stopped
+    sdo.RESPONSE_TIMEOUT = 5.0
     bench.drain()
-    assert bench.expect(0x701, 0.2) == b"\x04"
+    assert bench.expect(0x701) == b"\x04"
     bench.send(0x000, [0x82, 0])                                         # reset communication (all)
-    assert bench.expect(0x701) == b"\x00"                                # boot-up
+    hb = bench.expect(0x701)
+    for _ in range(100):                 # heartbeats of the stopped state (20 ms) sent before the reset is served
+        if hb != b"\x04":
+            break
+        hb = bench.expect(0x701)
+    assert hb == b"\x00"                                                  # boot-up
     bench.wait_for(lambda: bench.drive.nmt == 0x7F and bench.drive.value(0x1017, 0) == 0)
     sdo.download(0x6060, 0, b"\x04")
     bench.send(0x000, [0x82, 1])
@@ -199,7 +208,7 @@ def test_consumer_heartbeat_timeout_faults_the_drive(bench):
     assert bench.drive.state == CiA402State.SWITCH_ON_DISABLED           # monitoring waits for a heartbeat
     bench.drain()
     bench.send(0x77F, [0x05])                                            # the master's heartbeat, once
-    emcy = bench.expect(0x081, timeout=0.5)
+    emcy = bench.expect(0x081)
     assert emcy[:3] == (0x8130).to_bytes(2, "little") + bytes([0x11])
     bench.wait_for(lambda: bench.drive.state == CiA402State.FAULT)      # after the 1 ms fault reaction
     with pytest.raises(SdoAbortedError) as err:

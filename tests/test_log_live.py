@@ -43,7 +43,8 @@ def test_a_client_gets_every_nth_cycle_and_every_event_with_the_files_schemas():
         producer.start()
         try:
             channels, got = collect(f"ws://127.0.0.1:{view.port}", {CYCLE_TOPIC, EVENT_TOPIC},
-                                    until=lambda got: sum(t == EVENT_TOPIC for t, _, _ in got) >= 5)
+                                    until=lambda got: sum(t == EVENT_TOPIC for t, _, _ in got) >= 5
+                                    and sum(t == CYCLE_TOPIC for t, _, _ in got) >= 20)   # what is asserted
         finally:
             stop.set()
             producer.join(timeout=30)

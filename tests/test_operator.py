@@ -374,7 +374,7 @@ def test_status_stop_and_bad_requests_against_a_running_daemon(tmp_path, short_d
     wait_for_state(str(sock), "track", daemon)
     assert stat.S_IMODE(os.stat(sock).st_mode) == 0o660
 
-    first = cli("status", "--config", str(config), "--json")       # found through the config's operator.socket
+    first = cli("status", "--config", str(config), "--json", "--timeout", "10")   # via the config's operator.socket
     assert first.returncode == 0, first.stderr
     s1 = json.loads(first.stdout)
     assert s1["ok"] and s1["state"] == "track" and s1["controller"] == "fsmc"
@@ -385,7 +385,7 @@ def test_status_stop_and_bad_requests_against_a_running_daemon(tmp_path, short_d
     assert s1["tracking"]["error_mm"] is not None and s1["fault"] is None
     assert [d["state"] for d in s1["drives"]] == ["OPERATION_ENABLED"] * 2
 
-    text = cli("status", "--socket", str(sock))
+    text = cli("status", "--socket", str(sock), "--timeout", "10")
     assert text.returncode == 0, text.stderr
     for label in ("state:       track", "trajectory:  circle", "controller:  fsmc", "cycles:", "overruns:",
                   "wake_late", "tracking:", "fault:       none"):
@@ -400,11 +400,12 @@ def test_status_stop_and_bad_requests_against_a_running_daemon(tmp_path, short_d
     assert daemon.proc.poll() is None
     assert request(str(sock), "status")["state"] == "track"
 
-    follow = cli("status", "--socket", str(sock), "--follow", "--count", "3", "--interval", "0.1")
+    follow = cli("status", "--socket", str(sock), "--follow", "--count", "3", "--interval", "0.1",
+                 "--timeout", "10")
     assert follow.returncode == 0, (follow.stderr, sock.exists(), os.listdir(sock.parent), daemon.proc.poll(), daemon.lines[-5:])
     assert follow.stdout.count("error ") == 3 and "torque  T2" in follow.stdout and "timing  p99" in follow.stdout
 
-    stop = cli("stop", "--socket", str(sock), "--wait", "--wait-timeout", "60")
+    stop = cli("stop", "--socket", str(sock), "--timeout", "10", "--wait", "--wait-timeout", "60")
     assert stop.returncode == 0, (stop.stderr, daemon.proc.poll(), daemon.lines[-8:])
     assert "stop accepted" in stop.stdout and "has exited" in stop.stdout
     code, out = daemon.finish()
@@ -439,7 +440,8 @@ def test_follow_ends_cleanly_on_ctrl_c(tmp_path, short_dir, daemon_process):
     daemon = daemon_process(write_config(tmp_path, sock), "--duration", "120")
     wait_for_state(str(sock), "approach", daemon)
     viewer = subprocess.Popen([sys.executable, "-m", "fivebar_rt.cli", "status", "--socket", str(sock), "--follow",
-                               "--interval", "0.1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               "--interval", "0.1", "--timeout", "10"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         shown = read_lines_until(viewer.stdout, lambda lines: sum(line.startswith("fivebar-rt ") for line in lines) >= 2,
                                  context=lambda: f"daemon exit {daemon.proc.poll()}: {daemon.lines[-4:]}")
@@ -451,7 +453,7 @@ def test_follow_ends_cleanly_on_ctrl_c(tmp_path, short_dir, daemon_process):
     assert viewer.returncode == 0, err
     assert sum(line.startswith("fivebar-rt ") for line in shown) >= 2 and "Traceback" not in err
     assert daemon.proc.poll() is None                                  # the viewer's exit does not touch the daemon
-    stop = cli("stop", "--socket", str(sock), "--wait", "--wait-timeout", "60")
+    stop = cli("stop", "--socket", str(sock), "--timeout", "10", "--wait", "--wait-timeout", "60")
     assert stop.returncode == 0, (stop.stderr, daemon.finish()[1], daemon.lines[-8:])
     assert daemon.finish()[0] == 0
 
@@ -463,7 +465,7 @@ def test_estop_zeroes_torque_from_the_next_cycle_and_exits_14(tmp_path, short_di
     log = tmp_path / "run.mcap"
     daemon = daemon_process(write_config(tmp_path, sock), "--duration", "120", "--log", str(log))
     wait_for_state(str(sock), "track", daemon)
-    estop = cli("estop", "--socket", str(sock), "--json")
+    estop = cli("estop", "--socket", str(sock), "--json", "--timeout", "10")
     assert estop.returncode == 0, estop.stderr
     reply = json.loads(estop.stdout)
     assert reply["accepted"] == "estop" and reply["torque_zero_from_cycle"] == reply["cycle"] + 1
@@ -810,7 +812,7 @@ def test_follow_into_a_closed_pipe_ends_quietly(short_dir):
     path = short_dir / "c.sock"
     with serving(path, lambda cmd, request, peer: {"state": "track", "pid": os.getpid()}):
         viewer = subprocess.Popen([sys.executable, "-m", "fivebar_rt.cli", "status", "--socket", str(path), "--json",
-                                   "--follow", "--interval", "0.05"], stdout=subprocess.PIPE,
+                                   "--follow", "--interval", "0.05", "--timeout", "10"], stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE)
         try:
             first = viewer.stdout.readline()

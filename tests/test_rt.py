@@ -86,11 +86,12 @@ def test_deadline_past_by_less_than_a_period_runs_at_once_and_misses_nothing():
 
 
 def test_deadlines_long_past_are_counted_not_run_and_the_grid_is_kept():
-    period = 500_000_000                               # half a period of margin: survives a 200 ms stall
+    period = 500_000_000
     clock = rt.DeadlineClock(0.5)
-    t0 = time.monotonic_ns() - 10 * period - period // 2
+    t0 = time.monotonic_ns() - 10 * period - period // 50
     clock.start(t0)
-    # Deadlines t0+1P .. t0+10P are past; t0+11P is half a period ahead.
+    # Deadlines t0+1P .. t0+10P are past; t0+11P is 490 ms ahead: the margin a stall before wait() can take
+    # (a stall only moves time on, so t0+10P being only just past is no risk).
     late = clock.wait()
     assert late >= 0
     assert clock.missed == 10
@@ -117,7 +118,7 @@ def test_wait_sleeps_through_signals_to_its_deadline():
     previous = signal.signal(signal.SIGALRM, lambda signum, frame: received.append(signum))
     signal.setitimer(signal.ITIMER_REAL, 0.01, 0.01)
     try:
-        clock = rt.DeadlineClock(0.2)
+        clock = rt.DeadlineClock(0.5)                 # 50 SIGALRMs: a 200 ms stall merges some 20 of them into one
         clock.start()
         late = clock.wait()
     finally:

@@ -84,7 +84,8 @@ def test_round_trip_through_the_logger_process(tmp_path):
     w.start()
     w.event(0, 0.0, "state", "approach", 0)
     assert write_all(w, rows, block=True) == len(rows)
-    w.event(4999, 4.999, "fault", "following error axis 2 " + "é" * 200, 0x8611)
+    # blocking as the writes before it: after them the ring may be full still, and this test drops nothing
+    assert w.event(4999, 4.999, "fault", "following error axis 2 " + "é" * 200, 0x8611, block=True)
     w.close()
     w.close()  # idempotent
     assert w.dropped == 0

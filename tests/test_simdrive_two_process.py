@@ -127,7 +127,9 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
                 break
             next_t += period_ns
             time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9))
-        assert enabled_at is not None and enabled_at < 30, master.states()
+        # ~6 cycles on a quiet host; after a stall the cycles it spoiled run back to back, not waiting for the drives:
+        # 1 s bounds a 900 ms stall, well below MAX_CYCLES
+        assert enabled_at is not None and enabled_at < 100, master.states()
         assert cycles - enabled_at >= 120
         assert fresh_enough(), (sum(window), len(window), cycles)
         assert master.states() == (CiA402State.OPERATION_ENABLED,) * 2

@@ -160,7 +160,12 @@ def test_killed_logger_with_continue_keeps_tracking_and_counts_every_lost_cycle(
     in_file, offered, lost = map(int, re.search(r"(\d+) of (\d+) cycles in the file \(read back\), (\d+) lost",
                                                 err).groups())
     assert offered == int(re.search(r"cycles: (\d+) at", err).group(1)) > 4000
-    assert in_file == len(read_log(log_path)) == mcap_cycles(log_path) and lost == offered - in_file > 4000
+    log = read_log(log_path)
+    assert in_file == len(log) == mcap_cycles(log_path) and lost == offered - in_file
+    # measured from where the kill landed (the approach, on a quiet host; later if this test stalled): each of
+    # the 4000 tracked cycles the file does not hold is counted lost
+    tracked_in_file = int(np.count_nonzero(phase_of(log["flags"]) == int(Phase.TRACK)))
+    assert lost >= 4000 - tracked_in_file, (lost, tracked_in_file)
 
 
 def test_file_size_limit_mid_run_is_a_safe_stop_with_the_reason(tmp_path):
@@ -170,9 +175,12 @@ def test_file_size_limit_mid_run_is_a_safe_stop_with_the_reason(tmp_path):
     lines = []
     try:
         wait_for_line(proc, r"approach", lines)
-        # the logger's file may grow to 300 kB from now on: a later chunk does not fit (EFBIG, as a full
-        # disk's ENOSPC; the logger ignores SIGXFSZ to report it)
-        subprocess.run(["prlimit", "--pid", str(logger_pid(proc.pid)), "--fsize=300000"], check=True)
+        # the logger's file may grow by 300 kB from now on (~2 s of it; measured now, not at the approach's
+        # start, so a late prlimit is no risk): a later chunk does not fit (EFBIG, as a full disk's ENOSPC;
+        # the logger ignores SIGXFSZ to report it)
+        pid = logger_pid(proc.pid)
+        limit = (log_path.stat().st_size if log_path.exists() else 0) + 300_000
+        subprocess.run(["prlimit", "--pid", str(pid), f"--fsize={limit}"], check=True)
         wait_for_line(proc, r"LOG_FAILED", lines)
         out, err = finish(proc, timeout=300)
     finally:
@@ -187,7 +195,7 @@ def test_file_size_limit_mid_run_is_a_safe_stop_with_the_reason(tmp_path):
                                                 err).groups())
     log = read_log(log_path)
     assert in_file == len(log) > 0 and lost == offered - in_file > 0
-    assert log_path.stat().st_size <= 300_000
+    assert log_path.stat().st_size <= limit
 
 
 def test_a_file_size_limit_below_the_ring_is_one_line_before_the_drives_enable(tmp_path):

@@ -201,7 +201,11 @@ def test_run_with_calibration_tracks_and_a_power_cycle_invalidates_it(tmp_path, 
 
     # Even so, a longer stall of this process can cost 20 ms of TPDOs (or a heartbeat) before the power
     # cycle's boot-up frame is seen: that run must end in its safe stop, and a fresh set of drives,
-    # calibrated again, must then show the power cycle's fault.
+    # calibrated again, must then show the power cycle's fault. A stall shorter than the TPDO bound leaves
+    # the loop up to 3 cycles on stale angles instead, and the guard may stop that run on its following
+    # error (as test_daemon's bridge run): the same safe stop, of the motion class.
+    stall_stops = {FaultClass.COMMUNICATION: ("TPDO_MISSING", "HEARTBEAT_LOST"),
+                   FaultClass.MOTION: ("FOLLOWING_ERROR",)}
     for _attempt in range(3):
         d = drives(config)
         cal = calibrate_on(config)
@@ -209,11 +213,12 @@ def test_run_with_calibration_tracks_and_a_power_cycle_invalidates_it(tmp_path, 
         lines = []
         threading.Thread(target=power_cycle_while_tracking, args=(d, lines), daemon=True).start()
         outcome, summary = run(config, duration_s=30.0, out=quiet(lines))
-        assert outcome.exit_code == FaultClass.COMMUNICATION, (outcome.reason, lines)
         assert all(s in STOPPED_STATES for s in (dr.state for dr in d.set.drives.values()))
         if outcome.reason.startswith("DRIVE_REBOOTED"):
+            assert outcome.exit_code == FaultClass.COMMUNICATION, (outcome.reason, lines)
             break
-        assert outcome.reason.startswith(("TPDO_MISSING", "HEARTBEAT_LOST")), outcome.reason
+        assert outcome.exit_code in stall_stops, (outcome.reason, lines)
+        assert outcome.reason.startswith(stall_stops[outcome.exit_code]), outcome.reason
         d.close()
     assert outcome.reason.startswith("DRIVE_REBOOTED"), outcome.reason
     assert any("tracking circle" in line for line in lines), lines   # the calibrated angles were right

@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -36,7 +35,9 @@ def daemon_on_sim():
         config = CONFIG.replace(safety=safety, loop=loop)
         period = 1.0 / config.loop.rate_hz
         bus, drives = simulated_drives(config, None, period)
-        master = Master(bus, config.profile, (config.axes.motor2, config.axes.motor5), period, service=drives.poll)
+        # drives.poll looked up at each call: _inject_when_tracking wraps it, to act on the loop's own thread
+        master = Master(bus, config.profile, (config.axes.motor2, config.axes.motor5), period,
+                        service=lambda: drives.poll())
         made.append((bus, drives, master))
         master.boot(3.0)
         master.configure()
@@ -67,18 +68,20 @@ def test_drives_boot_enable_and_a_circle_is_tracked_within_target(daemon_on_sim)
     assert master.feedback.tpdo >= 2 * daemon.cycle - 4
 
 
-def _inject_when_tracking(daemon, action, after_s=0.3):
-    """Run `action` from a timer once the daemon has tracked for `after_s`; return the cycle it ran at."""
+def _inject_when_tracking(daemon, drives, action, after_s=0.3):
+    """Run `action` once the daemon has tracked for `after_s`, on the loop's own thread (in the drives' poll,
+    the master's service hook, after the SYNC): the cycle it ran at is the cycle it acted in, which a thread
+    reading the cycle and then acting (a GIL hand-off or a stall between the two) could not promise."""
     at = {}
+    poll = drives.poll
 
-    def wait_and_inject():
-        deadline = time.monotonic() + 10
-        while daemon.error_n * daemon.period_s < after_s and time.monotonic() < deadline:
-            time.sleep(0.005)
-        at["cycle"] = daemon.cycle
-        action()
+    def poll_and_inject(*args, **kwargs):
+        if not at and daemon.error_n * daemon.period_s >= after_s:
+            at["cycle"] = daemon.cycle
+            action()
+        return poll(*args, **kwargs)
 
-    threading.Thread(target=wait_and_inject, daemon=True).start()
+    drives.poll = poll_and_inject
     return at
 
 
@@ -91,7 +94,7 @@ def _inject_when_tracking(daemon, action, after_s=0.3):
 ])
 def test_each_injected_fault_ends_in_a_bounded_safe_stop(daemon_on_sim, name, inject, fault, detect_cycles):
     daemon, drives, master = daemon_on_sim(duration_s=5.0)
-    at = _inject_when_tracking(daemon, lambda: inject(drives))
+    at = _inject_when_tracking(daemon, drives, lambda: inject(drives))
     outcome = daemon.run()
     if fault is None:  # a drive fault arrives as EMCY and Fault; either is reported first
         assert daemon.fault in (Fault.EMCY, Fault.DRIVE_FAULT)
@@ -112,7 +115,7 @@ def test_an_emcy_frame_is_logged_as_an_event_with_its_code_and_meaning(daemon_on
     path = tmp_path / "emcy.mcap"
     with LogWriter(path, {"test": "emcy"}, {}, CONFIG.loop.rate_hz) as log:
         daemon.log = log
-        _inject_when_tracking(daemon, lambda: drives.raise_fault(1, code=0x2310, register=0x02))
+        _inject_when_tracking(daemon, drives, lambda: drives.raise_fault(1, code=0x2310, register=0x02))
         daemon.run()
     emcy = [e for e in read_log(path, strict=True).events if e.kind == "emcy"]
     assert [e.code for e in emcy] == [0x2310]
@@ -136,7 +139,7 @@ def test_malformed_frames_are_counted_and_ignored(daemon_on_sim):
     def flood():
         sent["n"] = sum(drives.send_malformed(kind, 1) for kind in ("wrong_dlc", "unknown_cob_id", "garbage"))
 
-    _inject_when_tracking(daemon, flood, after_s=0.2)
+    _inject_when_tracking(daemon, drives, flood, after_s=0.2)
     outcome = daemon.run()
     assert outcome.exit_code == 0, outcome.reason
     fb = master.feedback

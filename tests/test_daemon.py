@@ -37,7 +37,7 @@ def daemon_on_sim():
         bus, drives = simulated_drives(config, None, period)
         # drives.poll looked up at each call: _inject_when_tracking wraps it, to act on the loop's own thread
         master = Master(bus, config.profile, (config.axes.motor2, config.axes.motor5), period,
-                        service=lambda: drives.poll())
+                        service=lambda: drives.poll(), sdo_timeout_s=5.0)   # SDO: a host stall's bound
         made.append((bus, drives, master))
         master.boot(3.0)
         master.configure()

@@ -51,10 +51,11 @@ class Rig:
         self.sbus = open_bus({"interface": "virtual", "channel": channel, "bitrate": 1_000_000})
         self.plant = RecordingPlant(period_s)
         self.sim = SimDriveSet(self.sbus, profile, profile.eds_path, AXES, self.plant, silent=silent, **sim_kw)
-        self.master = Master(self.mbus, profile, AXES, period_s=period_s, service=self.sim.poll)
+        # SDO answers and boot-up frames return as soon as they come: generous bounds only cover a host stall
+        self.master = Master(self.mbus, profile, AXES, period_s=period_s, service=self.sim.poll, sdo_timeout_s=5.0)
         self.period_ns = int(period_s * 1e9)
 
-    def setup(self, boot_timeout=1.0):
+    def setup(self, boot_timeout=10.0):
         self.sim.start_thread()
         try:
             self.master.boot(boot_timeout)
@@ -422,7 +423,7 @@ def test_sdo_abort_names_node_index_subindex_and_code(tmp_path, sdo, code):
     rig = Rig(p)
     try:
         rig.sim.start_thread()
-        rig.master.boot(1.0)
+        rig.master.boot(10.0)
         with pytest.raises(FieldbusError) as err:
             rig.master.configure()
         e = err.value
@@ -441,7 +442,7 @@ def test_unsupported_mode_is_refused_before_writing(tmp_path):
     try:
         rig.sim.drive(1).values[(0x6502, 0)] = 1 << 9        # this drive: cst only
         rig.sim.start_thread()
-        rig.master.boot(1.0)
+        rig.master.boot(10.0)
         with pytest.raises(FieldbusError, match=r"node 1: 0x6502:00 .* lacks bit 3"):
             rig.master.configure()
     finally:

@@ -161,7 +161,7 @@ class Rig:
         self.peers = {a.node_id: PeerDrive(self.peer_net, a.node_id) for a in AXES}
         self.peer_net.connect()
         self.bus = can.Bus(interface="virtual", channel=channel)
-        self.master = Master(self.bus, self.profile, AXES, period_s=0.001)
+        self.master = Master(self.bus, self.profile, AXES, period_s=0.001, sdo_timeout_s=5.0)   # a stall's bound
         self.guard = Guard(SafetyConfig())
         self.commanded = []                     # (SYNC number, tau2, tau5) given to command()
 

@@ -46,7 +46,7 @@ def test_master_and_simulated_drives_on_vcan():
     mbus = open_bus({"interface": "socketcan", "channel": CHANNEL, "bitrate": 1_000_000})
     sbus = open_bus({"interface": "socketcan", "channel": CHANNEL})
     sim = SimDriveSet(sbus, profile, profile.eds_path, axes, StandInPlant())
-    master = Master(mbus, profile, axes, 0.001, service=sim.poll)
+    master = Master(mbus, profile, axes, 0.001, service=sim.poll, sdo_timeout_s=5.0)   # SDO: a host stall's bound
     try:
         sim.start_thread()
         master.boot(2.0)

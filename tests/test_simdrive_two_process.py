@@ -93,7 +93,7 @@ def test_master_and_simdrive_in_two_processes(bridge, tmp_path):
             assert time.monotonic() < end, "simdrive did not start"
         bus = open_bus({"interface": "remote", "channel": bridge, "bitrate": 1_000_000})
         period = 1.0 / RATE_HZ
-        master = Master(bus, profile, axes, period_s=period, sdo_timeout_s=1.0)
+        master = Master(bus, profile, axes, period_s=period, sdo_timeout_s=5.0)
         master.boot(5.0)
         master.configure()
         master.start()

@@ -85,7 +85,7 @@ class _Refused(Exception):
 
 
 class _Loader(yaml.SafeLoader):
-    """yaml.SafeLoader without aliases, deep nesting or duplicate keys; `1e6` is a number (as in YAML 1.2)."""
+    """yaml.SafeLoader without aliases, deep nesting or duplicate keys; plain scalars typed as in YAML 1.2."""
 
     def __init__(self, stream):
         super().__init__(stream)
@@ -129,9 +129,31 @@ def _key_name(index) -> str | None:
     return None
 
 
-_Loader.add_implicit_resolver(      # YAML 1.1 reads 1e6 as a string; whoever writes it means the number
-    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-    list("-+0123456789"))
+# Plain scalars are typed by YAML 1.2's core schema, not PyYAML's YAML 1.1: there `1e6` is a string while
+# `1:00` is 60 (base 60), `off`/`yes` are booleans and `010` is 8, each a silent surprise in a config.
+# Digit-group underscores (`1_000`) are kept, as Python reads them: they are unambiguous.
+_CORE_TAGS = {f"tag:yaml.org,2002:{t}" for t in ("bool", "int", "float", "null", "timestamp")}
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag not in _CORE_TAGS]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+for _tag, _pattern, _first in (
+        ("null", r"^(?:~|null|Null|NULL|)$", ["~", "n", "N", ""]),
+        ("bool", r"^(?:true|True|TRUE|false|False|FALSE)$", list("tTfF")),
+        ("int", r"^(?:[-+]?[0-9][0-9_]*|0o[0-7_]+|0x[0-9a-fA-F_]+)$", list("-+0123456789")),
+        ("float", r"^(?:[-+]?(?:\.[0-9_]+|[0-9][0-9_]*(?:\.[0-9_]*)?)(?:[eE][-+]?[0-9]+)?"
+                  r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$", list("-+.0123456789"))):
+    _Loader.add_implicit_resolver(f"tag:yaml.org,2002:{_tag}", re.compile(_pattern), _first)
+
+
+def _core_int(loader, node) -> int:
+    """An int by YAML 1.2's core schema: decimal (leading zeros too), 0o octal, 0x hexadecimal."""
+    text = loader.construct_scalar(node).replace("_", "")
+    if text.startswith(("0o", "0x")):
+        return int(text[2:], 8 if text[1] == "o" else 16)
+    return int(text, 10)
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int", _core_int)
 
 
 def _parse(text: str, source: str, key: str) -> Any:

@@ -193,6 +193,18 @@ def test_nesting_is_bounded(tmp_path):
     assert f"nested deeper than {MAX_DEPTH} levels" in str(err.value) and len(str(err.value)) < 600
 
 
+def test_plain_scalars_are_typed_by_yaml_1_2_not_1_1(tmp_path):
+    """YAML 1.1's surprises are strings or decimal here: base 60, yes/no/on/off, a leading-zero octal."""
+    f = tmp_path / "t.yaml"
+    f.write_text("a: 1:00\nb: off\nc: yes\nd: 010\ne: 0o17\nf: 0x3e8\ng: True\nh: ~\ni: 2026-12-17\nj: .inf\n")
+    assert load_yaml(f) == {"a": "1:00", "b": "off", "c": "yes", "d": 10, "e": 15, "f": 1000, "g": True, "h": None,
+                            "i": "2026-12-17", "j": math.inf}
+    daemon = config_copy(tmp_path, "loop.rate_hz", "1:00")
+    with pytest.raises(ConfigError) as err:
+        load_daemon_config(daemon)
+    assert str(err.value) == f"{daemon}: loop.rate_hz: expected a number, got '1:00'"
+
+
 def test_yaml_1_2_exponents_are_numbers_and_values_are_quoted_short(tmp_path):
     f = tmp_path / "n.yaml"
     f.write_text("a: 1e6\nb: -2.5E-3\nc: 1_000\nd: e5\n")

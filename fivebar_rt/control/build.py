@@ -28,6 +28,11 @@ def load_controllers(path: str | Path) -> ControllersConfig:
     return from_mapping(ControllersConfig, load_yaml(path), path)
 
 
+def inert_options(config: ControllersConfig) -> list[str]:
+    """One line per option switched on that does nothing with the rest of its law's gains (SlidingGains.inert)."""
+    return [line for name in ("smc", "fsmc") for line in getattr(config, name).inert(name)]
+
+
 def with_overrides(config: ControllersConfig, name: str, overrides: dict[str, str], source="--set"):
     """A copy with `key=value` overrides of one controller's gains (replay what-ifs)."""
     import dataclasses

@@ -105,6 +105,25 @@ class SlidingGains:
     observer_hold_mean: bool = False
     stable_rate_hz: tuple[float, float] = checked(RATES, RATE_RANGE, RATE_TEXT)
 
+    def inert(self, law: str) -> list[str]:
+        """One line per option switched on that these gains leave without effect. Accepted, not refused: a what-if
+        may switch off what others build on (`--set model_adaptation_per_s=0`); check-config and the daemon's start
+        report them, so that a switch that does nothing is not mistaken for one that does."""
+        found = []
+        if not self.model_adaptation_per_s:
+            found += [f"{law}.{key}: has no effect without {law}.model_adaptation_per_s > 0 (the estimate it acts on)"
+                      for key in ("approach_fit", "start_wait", "mass_scaled_switching", "model_residual_hz",
+                                  "model_metric_window_s") if getattr(self, key)]
+        elif self.start_wait and not self.approach_fit:
+            found.append(f"{law}.start_wait: has no effect without {law}.approach_fit")
+        if self.approach_decel_radps2 and not self.approach_speed_radps:
+            found.append(f"{law}.approach_decel_radps2: has no effect without {law}.approach_speed_radps > 0 "
+                         "(the approach surface it brakes)")
+        if self.reference_preview and not (self.delay_compensation or self.hold_feedforward):
+            found.append(f"{law}.reference_preview: has no effect without {law}.delay_compensation or "
+                         f"{law}.hold_feedforward (what reads the plan ahead)")
+        return found
+
 
 @dataclass(frozen=True, kw_only=True)
 class SMCGains(SlidingGains):

@@ -1,0 +1,61 @@
+"""Options switched on without what they build on: reported, and truly without effect.
+
+`SlidingGains.inert` names them (check-config and the daemon's start print the lines); each claim is
+held here by a closed loop: with the option's dependency off, switching the option on or off gives
+the same torques bit for bit, while with the dependency on it changes them (so the check can fail).
+"""
+import numpy as np
+import pytest
+
+from fivebar_rt.config import CONFIG_DIR
+from fivebar_rt.control.build import inert_options, load_controllers, with_overrides
+from fivebar_rt.model import load_robot_config
+from fivebar_rt.scenario import named_scenario
+from fivebar_rt.simulate import simulate
+
+ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
+CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")
+# a 13 cm start with a tool at 5 ms: an approach (the fit), the path (the estimate, the preview); and
+# a start on the path at rest (what the start wait is for)
+APPROACH = named_scenario("fig6-line-dt5-mismatch-payload")
+ON_PATH = named_scenario("fig4-circle-mismatch-payload")
+
+# (option, its "on" and "off" values, the dependency's "off" overrides)
+CASES = [
+    ("approach_fit", "true", "false", {"model_adaptation_per_s": "0"}),
+    ("start_wait", "true", "false", {"approach_fit": "false"}),
+    ("mass_scaled_switching", "true", "false", {"model_adaptation_per_s": "0"}),
+    ("model_residual_hz", "10", "0", {"model_adaptation_per_s": "0"}),
+    ("model_metric_window_s", "1", "0", {"model_adaptation_per_s": "0"}),
+    ("approach_decel_radps2", "20", "0", {"approach_speed_radps": "0"}),
+    ("reference_preview", "true", "false", {"delay_compensation": "false", "hold_feedforward": "false"}),
+]
+
+
+def _torques(law: str, overrides: dict[str, str], option: str) -> np.ndarray:
+    scenario = ON_PATH if option == "start_wait" else APPROACH
+    run = simulate(ROBOT_CONFIG, with_overrides(CONTROLLERS, law, overrides), scenario, law)
+    return np.stack([run.data["tau2"], run.data["tau5"]])
+
+
+def test_the_shipped_controllers_have_no_inert_option():
+    assert inert_options(CONTROLLERS) == []
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+@pytest.mark.parametrize("option, on, off, without", CASES, ids=[c[0] for c in CASES])
+def test_an_option_without_its_dependency_is_reported_and_changes_nothing(law, option, on, off, without):
+    config = with_overrides(CONTROLLERS, law, {**without, option: on})
+    lines = [line for line in inert_options(config) if line.startswith(f"{law}.{option}:")]
+    assert len(lines) == 1 and "has no effect without" in lines[0]
+    assert not [line for line in inert_options(with_overrides(CONTROLLERS, law, {**without, option: off}))
+                if line.startswith(f"{law}.{option}:")]
+    on_run = _torques(law, {**without, option: on}, option)
+    assert np.array_equal(on_run, _torques(law, {**without, option: off}, option))
+
+
+@pytest.mark.parametrize("option, on, off, without", CASES, ids=[c[0] for c in CASES])
+def test_with_its_dependency_on_the_option_acts(option, on, off, without):
+    # the shipped gains have every dependency on
+    on_run, off_run = _torques("fsmc", {option: on}, option), _torques("fsmc", {option: off}, option)
+    assert np.abs(on_run - off_run).max() > 1e-3

@@ -56,11 +56,7 @@ class Case:
     viscous_nms: float = checked(0.0, Range(0.0, 0.02, "N·m·s/rad"), "a viscous friction")
 
     def __post_init__(self):
-        unused = {"circle": ("aspect", "corner_mm", "turn"), "line": ("aspect", "corner_mm", "turn"),
-                  "lemniscate": ("angle_deg", "corner_mm", "turn"), "rectangle": ()}[self.path]
-        if self.start == "fig4":
-            unused += ("dir_deg",)
-        for name in unused:
+        for name in unused_fields(self.path, self.start):
             if getattr(self, name) != _DEFAULTS[name]:
                 raise Invalid(name, f"not used by path={self.path}, start={self.start}: leave it out")
         if self.path == "rectangle" and self.corner_mm > min(self.size_mm, self.aspect * self.size_mm):
@@ -101,6 +97,13 @@ class Case:
         return OFFSET_M * math.cos(d), OFFSET_M * math.sin(d)
 
 
+def unused_fields(path: str, start: str) -> tuple[str, ...]:
+    """The fields a case of this path kind and start does not read."""
+    unused = {"circle": ("aspect", "corner_mm", "turn"), "line": ("aspect", "corner_mm", "turn"),
+              "lemniscate": ("angle_deg", "corner_mm", "turn")}.get(path, ())
+    return unused + ("dir_deg",) if start == "fig4" else unused
+
+
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(Case)}
 # text key -> (field, unit suffixes accepted after the number); the first suffix is the canonical one
 KEYS = {"path": ("path", ()), "x": ("x_mm", ("mm",)), "y": ("y_mm", ("mm",)), "size": ("size_mm", ("mm",)),
@@ -120,6 +123,7 @@ def is_case(text: str) -> bool:
 def parse_case(text: str, source: str = "--case") -> Case:
     """A case from its text form; anything outside the ranges is one ConfigError naming the key."""
     data: dict = {}
+    typed: dict[str, str] = {}   # field -> the key it was given as
     for part in (p.strip() for p in text.split(",")):
         if not part:
             continue
@@ -133,8 +137,19 @@ def parse_case(text: str, source: str = "--case") -> Case:
                 break
         if field in data:
             raise ConfigError(source, key, "given twice")
+        if not value:
+            raise ConfigError(source, key, "expected a value after '='")
         data[field] = parse_value(value, source, key) if field not in ("path", "turn", "start") else value
-    return case_from_mapping(data, source)
+        typed[field] = key
+    # a key the path does not read is refused even at its default value: it was written for a reason
+    path, start = data.get("path", _DEFAULTS["path"]), data.get("start", _DEFAULTS["start"])
+    for field in unused_fields(path, start) if isinstance(path, str) and isinstance(start, str) else ():
+        if field in data:
+            raise ConfigError(source, typed[field], f"not used by path={path}, start={start}: leave it out")
+    try:
+        return case_from_mapping(data, source)
+    except ConfigError as exc:   # named as typed (`dt`), not by the field it sets (`dt_ms`)
+        raise ConfigError(source, typed.get(exc.key, exc.key), exc.expected) from None
 
 
 def case_from_mapping(data, source: str) -> Case:

@@ -37,14 +37,18 @@ def test_a_case_reads_with_or_without_units_and_its_name_reads_back_to_it():
 
 
 @pytest.mark.parametrize("text, message", [
-    ("dt=12ms", r"--case: dt_ms: expected a control period in \[1, 10\] ms, got 12"),
+    ("dt=12ms", r"--case: dt: expected a control period in \[1, 10\] ms, got 12"),
     ("speed=0.5", r"--case: speed: expected a speed factor in \[1, 3\] ×, got 0.5"),
-    ("payload=2.5kg", r"--case: payload_kg: expected a payload in \[0, 2\] kg, got 2.5"),
-    ("coulomb=0.2Nm", r"--case: coulomb_nm: expected a Coulomb friction in \[0, 0.15\] N·m, got 0.2"),
+    ("payload=2.5kg", r"--case: payload: expected a payload in \[0, 2\] kg, got 2.5"),
+    ("coulomb=0.2Nm", r"--case: coulomb: expected a Coulomb friction in \[0, 0.15\] N·m, got 0.2"),
     ("mass=1.5", r"--case: mass: expected a mass scale in \[0.8, 1.4\] ×, got 1.5"),
     ("path=circle,aspect=0.7", r"--case: aspect: not used by path=circle, start=fig4: leave it out"),
     ("path=square", r"--case: path: expected one of 'circle', 'line', 'lemniscate', 'rectangle', got 'square'"),
-    ("path=rectangle,size=20mm,aspect=0.5,corner=11mm", r"corner_mm: expected at most half the shorter side \(10 mm\)"),
+    ("path=rectangle,size=20mm,aspect=0.5,corner=11mm", r"--case: corner: expected at most half the shorter side \(10 mm\)"),
+    ("payload_kg=2.5", r"--case: payload_kg: expected a payload"),   # a field's own name is named as given
+    ("dt=", r"--case: dt: expected a value after '='"),
+    ("path=line,corner=10", r"--case: corner: not used by path=line, start=fig4: leave it out"),   # at its default
+    ("path=circle,dir=0deg", r"--case: dir: not used by path=circle, start=fig4: leave it out"),
     ("wind=3", r"--case: wind: expected key=value with a key among path, x, y"),
     ("dt=2ms,dt=3ms", r"--case: dt: given twice"),
 ])
@@ -144,7 +148,7 @@ def test_the_benchmark_refuses_a_case_outside_the_ranges_in_one_line():
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        "paper_benchmark: error: --case: dt_ms: expected a control period in [1, 10] ms, got 12"]
+        "paper_benchmark: error: --case: dt: expected a control period in [1, 10] ms, got 12"]
 
 
 def test_the_benchmark_refuses_a_gain_outside_its_range_in_one_line_before_running():
@@ -225,7 +229,7 @@ def test_simulate_and_check_config_take_a_case_and_a_polyline(tmp_path, capsys):
     assert out.startswith("scenario path=rectangle,size=40mm,corner=15mm,turn=cw,dt=10ms: ") and "dt = 10 ms" in out
     assert cli.main(["simulate", "--scenario", "path=rectangle,dt=12ms"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
-        "fivebar-rt: error: --scenario: dt_ms: expected a control period in [1, 10] ms, got 12"]
+        "fivebar-rt: error: --scenario: dt: expected a control period in [1, 10] ms, got 12"]
     scenario = tmp_path / "square.yaml"
     scenario.write_text("name: square\npath: {kind: polyline, waypoints_m: [[0.12, 0.34], [0.19, 0.34], [0.19, 0.41], "
                         "[0.12, 0.41]], corner_blend_m: 0.02}\n")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -35,6 +36,69 @@ def _need_plot(args) -> None:
             raise UserError("--plot needs matplotlib, which is not installed: pip install 'fivebar_rt[plot]'") from None
 
 
+def _output_file(flag: str, text: str, *, log: bool = False) -> Path:
+    """An output file named on the command line, checked before any work: no directory, in a directory
+    that exists, and it can be opened for writing (tried: a new file is removed again). A log must not
+    exist (the log writer never overwrites); a figure or a CSV may replace a file, never an MCAP log.
+    A problem is a UserError naming `flag`."""
+    import os
+
+    target = Path(text)
+    if target.is_dir():
+        raise UserError(f"{flag} {text}: is a directory: expected a file name in it")
+    if text.endswith(("/", os.sep)):
+        raise UserError(f"{flag} {text}: ends in {text[-1]}, a directory's name: expected a file name")
+    parent = target.parent
+    if not parent.is_dir():
+        raise UserError(f"{flag} {text}: directory {parent} " + ("is not a directory" if parent.exists()
+                                                                 else "does not exist"))
+    if log:
+        from .log.sink import part_path
+        for p in (target, part_path(target, 1)):       # the log writer's own refusal, before the work
+            if p.exists():
+                raise UserError(f"{flag} {p}: file exists; a log is never overwritten: choose another path or "
+                                "move the old run away")
+    elif target.exists():
+        if not target.is_file():
+            raise UserError(f"{flag} {text}: not a regular file: expected a file to write")
+        with open(target, "rb") as f:
+            if f.read(5) == b"\x89MCAP":
+                raise UserError(f"{flag} {text}: is an MCAP log: not overwriting what was recorded")
+    existed = target.exists()
+    try:                    # the one true test of "can be written": open it (a new file is removed again)
+        with open(target, "ab" if existed else "xb"):
+            pass
+        if not existed:
+            target.unlink()
+    except OSError as exc:
+        raise UserError(f"{flag} {text}: cannot write the file ({exc.strerror or exc})") from None
+    return target
+
+
+@contextlib.contextmanager
+def _writing(flag: str, target: Path):
+    """A write that fails after the work (disk full, ...): one line naming the flag, not a traceback."""
+    try:
+        yield
+    except OSError as exc:
+        raise UserError(f"{flag} {target}: cannot write the file ({exc.strerror or exc})") from None
+
+
+def _plot_file(text: str, flag: str = "--plot") -> Path:
+    """A --plot target: a format matplotlib writes (no suffix: .png, the file written says so)."""
+    from matplotlib.figure import Figure
+
+    target = _output_file(flag, text)
+    formats = Figure().canvas.get_supported_filetypes()
+    suffix = target.suffix[1:].lower()
+    if not suffix:
+        return _output_file(flag, str(target.with_name(target.name + ".png")))
+    if suffix not in formats:
+        raise UserError(f"{flag} {text}: unsupported format .{suffix}: expected a file name ending in one of "
+                        f"{', '.join('.' + f for f in sorted(formats))}")
+    return target
+
+
 def _progress(label: str):
     """A one-line progress indicator on stderr, only when stderr is a terminal."""
     if not sys.stderr.isatty():
@@ -60,11 +124,24 @@ def cmd_simulate(args) -> int:
         print("\n".join(scenario_names() + shipped_scenarios()))
         return 0
     _need_plot(args)
+    asked = CONTROLLER_NAMES if args.controller == "all" else (args.controller,)   # None: the file's default
+    logs, plots = {}, {}            # every output checked before the simulation runs
+    for name in asked:
+        if args.log:
+            logs[name] = _output_file("--log", args.log if len(asked) == 1 else
+                                      str(Path(args.log).with_suffix(f".{name}.mcap")), log=True)
+        if args.plot:
+            plots[name] = _plot_file(args.plot if len(asked) == 1 else _per_run(args.plot, name))
+    clash = {p.resolve() for p in logs.values()} & {p.resolve() for p in plots.values()}
+    if clash:
+        raise UserError(f"--log and --plot both name {clash.pop()}: the figure would replace the log")
     robot = load_robot_config(args.robot)
     model = load_robot_config(args.model) if args.model else None
     controllers = load_controllers(args.controllers)
     scenario = load_scenario(args.scenario)
-    names = CONTROLLER_NAMES if args.controller == "all" else (args.controller or controllers.default,)
+    names = [name or controllers.default for name in asked]
+    logs = {n or controllers.default: p for n, p in logs.items()}
+    plots = {n or controllers.default: p for n, p in plots.items()}
     columns, runs = {}, {}
     for name in names:
         run = simulate(robot, controllers, scenario, name, progress=_progress(f"{scenario.name} {name}"),
@@ -74,18 +151,23 @@ def cmd_simulate(args) -> int:
           f"dt = {scenario.dt_s * 1e3:g} ms, {scenario.duration_s:g} s simulated")
     print(metrics_table(columns))
     print("simulation speed: " + ", ".join(f"{n} {r.realtime_factor:.0f}× real time" for n, r in runs.items()))
-    if args.log:
+    if logs:
         from .simulate import write_log
         for name, run in runs.items():
-            target = Path(args.log) if len(runs) == 1 else Path(args.log).with_suffix(f".{name}.mcap")
-            write_log(run, model or robot, controllers, target, plant_robot=robot if model else None)
-            print(f"log written to {target}")
-    if args.plot:
-        for name, run in runs.items():
-            target = Path(args.plot) if len(runs) == 1 else Path(args.plot).with_suffix(f".{name}.png")
-            plot_run(run.data, target, title=f"{scenario.name} — {name}")
-            print(f"plot written to {target}")
+            write_log(run, model or robot, controllers, logs[name], plant_robot=robot if model else None)
+            print(f"log written to {logs[name]}")
+    for name, run in runs.items():
+        if name in plots:
+            with _writing("--plot", plots[name]):
+                plot_run(run.data, plots[name], title=f"{scenario.name} — {name}")
+            print(f"plot written to {plots[name]}")
     return 0
+
+
+def _per_run(text: str, name: str) -> str:
+    """`--controller all`: out.png -> out.ctc.png (the format asked kept; no suffix: .png)."""
+    path = Path(text)
+    return str(path.with_suffix(f".{name}{path.suffix or '.png'}"))
 
 
 def add_simulate(sub) -> None:
@@ -124,6 +206,8 @@ def cmd_replay(args) -> int:
     )
 
     _need_plot(args)
+    plot = _plot_file(args.plot) if args.plot else None       # before the log is read
+    csv = _output_file("--csv", args.csv) if args.csv else None
     sets = [_parse_set(text) for text in args.set or ()]
     names = list(dict.fromkeys(args.controller or ()))
     reading = _progress(f"reading {' '.join(map(str, args.files))}")   # the reader reports no progress:
@@ -172,16 +256,18 @@ def cmd_replay(args) -> int:
                   f"never acted on the robot, so this compares control effort on the same inputs, not closed-loop "
                   f"tracking ({window}):")
             print(what_if_table(columns))
-    if args.plot:
+    if plot is not None:
         mask = tracking_mask(log)
         if mask.sum() < 2:
             raise UserError(f"--plot: {log.paths[0]} has fewer than 2 tracking cycles: nothing to plot")
         title = f"{Path(log.paths[0]).name} — {log.metadata.get('fivebar_rt', {}).get('controller', '')}"
-        plot_run(tracking_data(log, mask), args.plot, title=title)
-        print(f"plot written to {args.plot}")
-    if args.csv:
-        rows = write_csv(log, args.csv, progress=_progress("csv"))
-        print(f"csv written to {args.csv} ({rows} rows, {len(log.fields)} fields)")
+        with _writing("--plot", plot):
+            plot_run(tracking_data(log, mask), plot, title=title)
+        print(f"plot written to {plot}")
+    if csv is not None:
+        with _writing("--csv", csv):
+            rows = write_csv(log, csv, progress=_progress("csv"))
+        print(f"csv written to {csv} ({rows} rows, {len(log.fields)} fields)")
     return code
 
 
@@ -215,7 +301,8 @@ def add_replay(sub) -> None:
                    help="what-if gain override (repeatable), e.g. k_nm=3 or smc.k_nm=3; alone: the logged controller")
     p.add_argument("--plot", metavar="PNG", help="the paper-style figure of the tracking phase")
     p.add_argument("--csv", metavar="CSV", help="every cycle field, header row, one row per cycle")
-    p.add_argument("--events", type=int, default=20, metavar="N", help="events listed in the summary (default 20)")
+    p.add_argument("--events", type=_count, default=20, metavar="N",
+                   help="events listed in the summary (default 20; 0: none, the count only)")
     p.add_argument("--closed-loop", action="store_true",
                    help="simulate each --controller (default: the logged one) on the plant identified from this log "
                         "(or --plant), from its initial state on its own reference; predicted beside logged tracking")
@@ -325,6 +412,7 @@ def cmd_check_config(args) -> int:
     bad = 0
     for file in args.files:
         try:
+            _regular_file(file)
             data = load_yaml(file)
             keys = set(data) if isinstance(data, dict) else set()
             for marks, kind, loader in loaders:
@@ -341,6 +429,20 @@ def cmd_check_config(args) -> int:
             bad += 1
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
     return EXIT_USAGE if bad else 0
+
+
+def _regular_file(file) -> None:
+    """A FIFO, device or socket is refused before it is opened (reading a FIFO blocks until a writer comes).
+    Only the files named on the command line: the files a config refers to are opened by config.load_yaml,
+    which would need the same test to refuse them."""
+    import os
+    import stat
+    try:
+        mode = os.stat(file).st_mode
+    except OSError:
+        return                          # load_yaml says why it cannot be read
+    if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
+        raise ConfigError(str(file), "", "not a regular file (a FIFO, device or socket): expected a YAML file")
 
 
 def _check_scenario_matrix(path):
@@ -366,33 +468,124 @@ def cmd_run(args) -> int:
     import dataclasses
 
     from .control.build import CONTROLLER_NAMES
-    from .daemon_config import load_daemon_config
+    from .daemon_config import check_daemon_config
     from .fieldbus import override_bus
     from .loop import CONFIGURED, run
     from .scenario import load_scenario
 
-    config = load_daemon_config(args.config)
-    plant = None
+    if args.controller and args.controller not in CONTROLLER_NAMES:
+        raise UserError(f"--controller: expected one of {', '.join(CONTROLLER_NAMES)}, got {args.controller!r}")
+    # '' is a scenario name like any other (simulate refuses it too), not "no scenario"
+    scenario = load_scenario(args.scenario) if args.scenario is not None else None
+    # The overrides go in first and the daemon's rules are checked once, on what will run: a file's
+    # rate outside its law's range is no reason to refuse `--rate` inside it.
+    file_config = _load_daemon_config_unchecked(args.config)
+    config, plant = file_config, None
+    # what the command line changed, for messages: (its name as the loop rate or None, its name,
+    # a hint, the config without that change)
+    undo: list = []
     if args.bus:
         config = config.replace(bus=override_bus(config.bus, args.bus))
-    if args.rate:
-        config = config.replace(loop=dataclasses.replace(config.loop, rate_hz=args.rate))
-    if args.controller:
-        if args.controller not in CONTROLLER_NAMES:
-            raise UserError(f"--controller: expected one of {', '.join(CONTROLLER_NAMES)}, got {args.controller!r}")
-        config = config.replace(controller=args.controller)
-    if args.scenario:
-        scenario = load_scenario(args.scenario)
-        config = config.replace(trajectory=dataclasses.replace(config.trajectory, path=scenario.path))
+    if scenario is not None:
+        path = scenario.path
+        if path.ramp_s < file_config.trajectory.path.ramp_s:     # the daemon starts tracking at rest
+            path = dataclasses.replace(path, ramp_s=file_config.trajectory.path.ramp_s)
+        undo.append((None, f"the path of --scenario {scenario.name}", "",
+                     lambda c: c.replace(trajectory=file_config.trajectory)))
+        config = config.replace(trajectory=dataclasses.replace(config.trajectory, path=path))
         plant = scenario.plant
+    rate = None
+    if args.rate:
+        rate = args.rate
+        undo.append((f"--rate {rate:g} (loop.rate_hz)", f"--rate {rate:g}", "", None))
+    elif scenario is not None:      # the scenario's control period, as simulate runs it
+        rate = 1.0 / scenario.dt_s
+        dt = f"dt = {scenario.dt_s * 1e3:g} ms"
+        undo.append((f"--scenario {scenario.name}: {dt}, loop.rate_hz {rate:g}",
+                     f"--scenario {scenario.name}'s {dt} as the loop rate", "; --rate HZ sets another rate", None))
+    if rate is not None:
+        undo[-1] = (*undo[-1][:3], lambda c: c.replace(loop=file_config.loop))
+        config = config.replace(loop=dataclasses.replace(config.loop, rate_hz=rate))
+    if args.controller:
+        undo.append((None, f"--controller {args.controller}", "",
+                     lambda c: c.replace(controller=file_config.controller)))
+        config = config.replace(controller=args.controller)
     if args.live is not None:
         if not (args.log or config.log.path):
             raise UserError("--live: the logger process serves the live view: give --log FILE (or log.path)")
         config = config.replace(log=dataclasses.replace(config.log, live_port=args.live))
+    try:
+        check_daemon_config(config)     # run() checks again: the same rules, the same answer
+    except ConfigError as exc:
+        raise _blamed(exc, config, undo, check_daemon_config) from None
+    if scenario is not None:
+        console.err(_scenario_note(scenario, config, args))
     outcome, summary = run(config, sim=args.sim, plant=plant, duration_s=args.duration,
                            log_path=args.log or config.log.path, socket_path=args.socket or CONFIGURED)
     console.out(summary)        # a closed stdout costs the summary line, never the run's exit code
     return outcome.exit_code
+
+
+def _load_daemon_config_unchecked(path):
+    """The daemon config with each file's own checks, without `check_daemon_config`'s rules between keys.
+
+    `load_daemon_config` runs those rules on the file as written; `run` needs them on the config after
+    its overrides (--rate, --controller, --scenario), and checks it itself. daemon_config has no loader
+    without the check yet, so its call is skipped for the duration of this load (single-threaded CLI).
+    """
+    from . import daemon_config
+
+    check = daemon_config.check_daemon_config
+    daemon_config.check_daemon_config = lambda config: None
+    try:
+        return daemon_config.load_daemon_config(path)
+    finally:
+        daemon_config.check_daemon_config = check
+
+
+def _blamed(exc: ConfigError, config, undo, check) -> Exception:
+    """The refusal of an overridden config, naming the command-line change it comes from (if one does).
+
+    A change is to blame when the config without it does not fail the same way. A loop rate the command
+    line set is named first (`--rate 50 (loop.rate_hz): expected ...`), any other change after the message.
+    """
+    for rate_name, label, hint, without in undo:
+        if rate_name is not None and exc.key == "loop.rate_hz":     # the rate is the command line's
+            return UserError(f"{rate_name}: {exc.expected}{hint}")
+        try:
+            check(without(config))
+        except ConfigError as other:
+            if str(other) == str(exc):
+                continue                # fails the same way without it: not this change
+        return UserError(f"{exc} (with {label}{hint})")
+    return exc
+
+
+def _scenario_note(scenario, config, args) -> str:
+    """One line: what `run --scenario` took from the scenario, and what it did not."""
+    path, asked = config.trajectory.path, scenario.path
+    took = [f"its path ({path.kind}, speed {path.speed:g})"]
+    kept = []
+    if path.ramp_s > asked.ramp_s:
+        kept.append(f"the config's ramp of {path.ramp_s:g} s (the scenario's {asked.ramp_s:g} s is shorter: "
+                    "tracking starts at rest)")
+    if args.rate:
+        kept.append(f"--rate {args.rate:g} Hz (not the scenario's dt = {scenario.dt_s * 1e3:g} ms)")
+    else:
+        took.append(f"its dt = {scenario.dt_s * 1e3:g} ms as the loop rate ({config.loop.rate_hz:g} Hz)")
+    not_taken = ["its start (the offline benchmark's; the daemon approaches the path's start itself)",
+                 f"its duration ({scenario.duration_s:g} s: --duration sets the tracking time)"]
+    if scenario.singularity_margin != config.trajectory.singularity_margin:
+        not_taken.append(f"its singularity margin ({scenario.singularity_margin:g}: trajectory.singularity_margin "
+                         f"{config.trajectory.singularity_margin:g} applies)")
+    if args.sim:
+        took.append("its plant")
+    else:
+        not_taken.append("its plant (simulated drives only)")
+    text = f"fivebar-rt: scenario {scenario.name}: took {', '.join(took)}"
+    if kept:
+        text += f"; kept {', '.join(kept)}"
+    return text + f"; not taken: {', '.join(not_taken)}"
 
 
 def add_run(sub) -> None:
@@ -419,6 +612,16 @@ def _port(text: str) -> int:
     if not 0 <= port <= 65535:
         raise argparse.ArgumentTypeError(f"expected a TCP port 0..65535, got {text!r}")
     return port
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}")
+    return value
 
 
 def _positive_float(text: str) -> float:

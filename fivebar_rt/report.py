@@ -72,14 +72,14 @@ def summary_text(daemon, outcome) -> str:
         f"cycles: {s['cycles']} at {d.config.loop.rate_hz:g} Hz, tracked {d.tracked_s:.2f} s; "
         f"overruns: {s['overruns']['late_wake']} late wake, {s['overruns']['slow_cycle']} slow cycle; "
         f"missed deadlines: {d.clock.missed}",
-        "timing (µs)    median     p99   p99.9     max",
+        "timing (µs)" + "".join(f" {q:>9}" for q in ("median", "p99", "p99.9", "max")),
     ]
     for metric in ("wake_late", "wait", "compute", "total") + (("log",) if d.log is not None else ()):
         if not s["cycles"]:
             lines.append("  no cycles timed yet")
             break
-        lines.append(f"  {metric:<10} {us(metric, 'median'):8.1f}{us(metric, 'p99'):8.1f}"
-                     f"{us(metric, 'p999'):8.1f}{us(metric, 'max'):8.1f}")
+        # a space before each column: a value past 1 s (7 digits) widens its column, never joins the next
+        lines.append(f"  {metric:<9}" + "".join(f" {us(metric, q):9.1f}" for q in ("median", "p99", "p999", "max")))
     lines.append("tracking error: no tracking yet" if rms is None else
                  f"tracking error: RMS {rms:.4f} mm, max {d.error_max * 1e3:.4f} mm")
     lines.append(d.hardware.traffic_text())

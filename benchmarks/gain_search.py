@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 
@@ -64,7 +65,7 @@ def _round(value: float) -> float:
 
 
 def _ranges(controller: str, gains, given: list[str]) -> dict[str, tuple[float, float]]:
-    fields = {f.name for f in dataclasses.fields(gains)}
+    fields = {f.name: f for f in dataclasses.fields(gains)}
     ranges = {k: v for k, v in RANGES[controller].items() if k in fields}
     for text in given:
         key, _, span = text.partition("=")
@@ -75,12 +76,29 @@ def _ranges(controller: str, gains, given: list[str]) -> dict[str, tuple[float, 
             lo, hi = float(low), float(high)
         except ValueError:
             raise ConfigError("--gain", key, f"expected KEY=LOW:HIGH with two numbers, got {span!r}") from None
-        if not 0.0 < lo < hi:
+        if not 0.0 < lo < hi or not math.isfinite(hi):
             raise ConfigError("--gain", key, f"expected 0 < LOW < HIGH (log-space steps), got {lo:g}:{hi:g}")
+        value = getattr(gains, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError("--gain", key, f"not a numeric gain (it is {value!r}): only numbers are searched")
+        check = fields[key].metadata.get("check")
+        if check is not None and not (check[0](lo) and check[0](hi)):
+            raise ConfigError("--gain", key, f"{lo:g}:{hi:g} leaves the gain's declared range: expected {check[1]}")
         ranges[key] = (lo, hi)
     if not ranges:
         raise ConfigError("--gain", "", f"no gain of {controller} to search: give --gain KEY=LOW:HIGH")
     return ranges
+
+
+def _fixed(pairs: list[str], controller: str) -> dict[str, str]:
+    """--set KEY=VALUE or NAME.KEY=VALUE, NAME the searched controller: {KEY: VALUE}."""
+    fixed = {}
+    for pair in pairs:
+        name, key, value = sweep.parse_set(pair, f"KEY=VALUE or {controller}.KEY=VALUE, e.g. --set kf_nm=3")
+        if name not in (None, controller):
+            raise sweep.SweepError(f"--set {pair!r}: {name} is not the searched controller (--controller {controller})")
+        fixed[key] = value
+    return fixed
 
 
 def search(pool, names, controller, base: dict[str, float], fixed: dict[str, str], ranges, budget: int,
@@ -130,10 +148,11 @@ def main(argv=None) -> int:
     parser.add_argument("--gain", action="append", default=[], metavar="KEY=LOW:HIGH",
                         help="search this gain in this range (adds to or replaces the defaults)")
     parser.add_argument("--only", default="", help="search only these comma-separated gains")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a fixed gain override")
+    parser.add_argument("--set", action="append", default=[], metavar="[NAME.]KEY=VALUE",
+                        help="a fixed gain override of the searched controller, e.g. kf_nm=3 or fsmc.kf_nm=3")
     parser.add_argument("--budget", type=int, default=30, help="gain sets to evaluate, the start included (default 30)")
     parser.add_argument("--step", type=float, default=0.4, help="first relative step (default 0.4: ×1.4 and ÷1.4)")
-    parser.add_argument("--min-step", type=float, default=0.05)
+    parser.add_argument("--min-step", type=float, default=0.05, help="stop below this step (default 0.05; > 0, ≤ --step)")
     sweep.add_arguments(parser)
     args = parser.parse_args(argv)
     try:
@@ -146,8 +165,13 @@ def main(argv=None) -> int:
 def run(args) -> int:
     if args.budget < 1:
         raise ConfigError("--budget", "", f"expected at least 1, got {args.budget}")
+    if not (math.isfinite(args.step) and args.step > 0.0):
+        raise ConfigError("--step", "", f"expected a relative step > 0 (0.4: ×1.4 and ÷1.4), got {args.step:g}")
+    if not (math.isfinite(args.min_step) and 0.0 < args.min_step <= args.step):
+        raise ConfigError("--min-step", "", f"expected a step > 0 and at most --step ({args.step:g}), got {args.min_step:g}")
+    sweep.check_arguments(args)
     controllers = matrix.controllers_config()
-    fixed = dict(pair.partition("=")[::2] for pair in args.set)
+    fixed = _fixed(args.set, args.controller)
     gains = getattr(with_overrides(controllers, args.controller, fixed), args.controller) if fixed else \
         getattr(controllers, args.controller)
     ranges = _ranges(args.controller, gains, args.gain)

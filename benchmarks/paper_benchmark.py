@@ -8,7 +8,10 @@
 
 Cases run as independent tasks through fivebar_rt/sweep.py: local processes (--workers, default the CPU
 count) or a Dask cluster (--scheduler). Writes docs/paper-benchmark.md (--matrix paper) or
-docs/extended-benchmark.md (extended, both), with plots in docs/img/, unless --no-write, --filter or --case.
+docs/extended-benchmark.md (extended, both), with plots in docs/img/, only from the run those docs describe:
+the whole matrix, ctc, smc and fsmc, the shipped gains (no --filter, --case, --set or fewer --controllers;
+another run says in one line that it writes nothing). --save keeps a run with how it was made (matrix,
+controllers, filter or cases, overrides); --load judges it again, taking those from the file.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import os
 import pickle
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,7 +32,7 @@ import numpy as np
 
 from fivebar_rt import matrix, sweep
 from fivebar_rt.config import CONFIG_DIR, ConfigError
-from fivebar_rt.control.build import load_controllers
+from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers
 from fivebar_rt.extended import load_cases
 from fivebar_rt.model import load_robot_config
 from fivebar_rt.replay import plot_run
@@ -37,15 +41,40 @@ from fivebar_rt.simulate import simulate
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 PLOTS = ("fig5-circle-mismatch", "fig6-lemniscate-2x-dt5-mismatch-payload", "fig4-line-2x-mismatch")
+DEFAULT_MATRIX, DEFAULT_CONTROLLERS = "paper", "ctc,smc,fsmc"
+SAVE_FORMAT = "fivebar_rt paper_benchmark results, format 2"   # a --save file: a dict with this "format"
+SAVE_KEYS = ("made", "labels", "done", "names", "left_out", "wall", "where", "load")
 
 
-def _overrides(pairs):
+def _overrides(pairs, controllers):
+    """--set CTL.KEY=VALUE, CTL one of --controllers: {CTL: {KEY: VALUE}}."""
     by_controller = {}
     for pair in pairs:
-        key, _, value = pair.partition("=")
-        name, _, gain = key.partition(".")
+        name, gain, value = sweep.parse_set(pair, "CTL.KEY=VALUE, e.g. --set fsmc.kf_nm=3.5")
+        if name is None:
+            raise sweep.SweepError(f"--set {pair!r}: expected CTL.KEY=VALUE with CTL the controller "
+                                   f"({', '.join(CONTROLLER_NAMES)}), e.g. --set fsmc.{gain}={value}")
+        if name not in controllers:
+            raise sweep.SweepError(f"--set {pair!r}: {name} is not among --controllers ({','.join(controllers)}): "
+                                   "the override would go unused")
         by_controller.setdefault(name, {})[gain] = value
     return by_controller
+
+
+def _controllers(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise ConfigError("--controllers", repr(text), f"expected a comma-separated list of {', '.join(CONTROLLER_NAMES)}")
+    for c in names:
+        if c not in CONTROLLER_NAMES:
+            raise ConfigError("--controllers", c, f"unknown controller (expected one of: {', '.join(CONTROLLER_NAMES)})")
+    if len(set(names)) != len(names):
+        raise ConfigError("--controllers", text, "a controller is named twice")
+    return names
+
+
+def _median(values) -> float:
+    return float(np.median(values)) if len(values) else math.nan
 
 
 def is_offset(name):
@@ -89,8 +118,9 @@ def summarise(results, controllers):
         reach = [m.time_to_1mm_s for s, m in ms.items() if m and is_offset(s)]
         chat = [m.chattering_nm_per_s for m in ms.values() if m]
         sat = [m.saturated_pct for m in ms.values() if m]
-        rows.append(f"| {c} | {len(ok)}/{len(ms)} | {np.median(rms):.3f} | {max(rms):.3f} | "
-                    f"{np.median(reach):.3f} | {max(reach):.3f} | {np.median(chat):.1f} | {np.median(sat):.2f} |")
+        rows.append(f"| {c} | {len(ok)}/{len(ms)} | {_median(rms):.3f} | {max(rms, default=math.nan):.3f} | "
+                    f"{_median(reach):.3f} | {max(reach, default=math.nan):.3f} | {_median(chat):.1f} | "
+                    f"{_median(sat):.2f} |")
     return ["| controller | converged | median RMS (mm) | worst RMS (mm) | median time to 1 mm (s) | "
             "worst time to 1 mm (s) | median torque TV (N·m/s) | median % saturated |",
             "|---|---|---|---|---|---|---|---|", *rows]
@@ -115,19 +145,25 @@ def shortfalls(results, controller):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default="paper",
-                        help="the paper's 216 scenarios, the extended matrix (fivebar_rt/extended.py), or both")
-    parser.add_argument("--filter", default="", help="only scenarios whose name contains all these comma-separated parts")
+    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default=None,
+                        help="the paper's 216 scenarios (the default), the extended matrix (fivebar_rt/extended.py), "
+                             "or both")
+    parser.add_argument("--filter", default=None, help="only scenarios whose name contains all these comma-separated parts")
     parser.add_argument("--case", action="append", default=[], metavar="KEY=VALUE,...",
                         help="run this extended case (any in the ranges, e.g. 'dt=7ms,speed=2.3,payload=1.7kg'); repeatable")
     parser.add_argument("--cases", metavar="FILE.yaml", help="run the extended cases listed in this YAML file")
-    parser.add_argument("--controllers", default="ctc,smc,fsmc")
-    parser.add_argument("--set", action="append", default=[], metavar="CTL.KEY=VALUE", help="gain override")
+    parser.add_argument("--controllers", default=None, help=f"comma-separated (default {DEFAULT_CONTROLLERS})")
+    parser.add_argument("--set", action="append", default=[], metavar="CTL.KEY=VALUE",
+                        help="gain override of a controller among --controllers, e.g. fsmc.kf_nm=3.5; repeatable")
     sweep.add_arguments(parser)
     parser.add_argument("--jobs", type=int, help="the same as --workers (kept for old scripts)")
     parser.add_argument("--no-write", action="store_true", help="print only; don't write docs/")
-    parser.add_argument("--save", metavar="FILE.pickle", help="keep the extended run's results here (for --load)")
-    parser.add_argument("--load", metavar="FILE.pickle", help="judge and write the results --save kept: no run")
+    parser.add_argument("--save", metavar="FILE.pickle",
+                        help="keep the run's results and how it was made here (for --load); its directory is "
+                             "checked before the run")
+    parser.add_argument("--load", metavar="FILE.pickle",
+                        help="judge the results --save kept, no run: matrix, controllers, filter or cases and --set "
+                             "come from the file (given too, they must agree with it)")
     args = parser.parse_args(argv)
     try:
         return run(args)
@@ -136,43 +172,223 @@ def main(argv=None):
         return 2
 
 
+def _workers(args) -> int | None:
+    sweep.check_arguments(args)
+    sweep.check_workers(args.jobs, "--jobs")
+    if args.workers is not None and args.jobs is not None and args.workers != args.jobs:
+        raise sweep.SweepError(f"--jobs {args.jobs} and --workers {args.workers}: give one (--jobs is --workers)")
+    return args.workers if args.workers is not None else args.jobs
+
+
+def _check_save(path: str) -> None:
+    """Refuse a --save the run could not write, before the run: a directory, a missing or unwritable folder."""
+    target = Path(path)
+    if not path or target.is_dir():
+        raise ConfigError("--save", repr(path), "expected a file name (FILE.pickle), not a directory")
+    folder = target.parent
+    if not folder.is_dir():
+        raise ConfigError("--save", path, f"its directory {folder} " +
+                          ("is not a directory" if folder.exists() else "does not exist"))
+    try:        # what the save will do, tried now: a temporary file in the same directory
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=f".{target.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError("--save", path, f"its directory {folder} is not writable ({exc.strerror or exc})") from None
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ConfigError("--save", path, "exists and is not writable")
+
+
+def _save(path: str, record: dict) -> None:
+    """Written whole or not at all: a temporary file in the same directory, renamed over `path`."""
+    target = Path(path)
+    fd, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(record, f, protocol=pickle.HIGHEST_PROTOCOL)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)     # as open() would have made it (mkstemp's is 0600)
+        os.replace(temporary, target)
+    except BaseException:
+        try:
+            os.unlink(temporary)
+        except OSError:
+            pass
+        raise
+
+
+def _load(path: str) -> dict:
+    """A --save file, checked whole: anything else is one ConfigError naming --load and the file."""
+    if not path:
+        raise ConfigError("--load", "''", "expected a FILE.pickle written by --save")
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)
+    except IsADirectoryError:
+        raise ConfigError("--load", path, "is a directory: expected a FILE.pickle written by --save") from None
+    except FileNotFoundError:
+        raise ConfigError("--load", path, "no such file") from None
+    except OSError as exc:
+        raise ConfigError("--load", path, f"cannot read it ({exc.strerror or exc})") from None
+    except Exception as exc:    # truncated, corrupt, not a pickle, or a pickle of classes that are gone
+        raise ConfigError("--load", path, f"not a results file written by --save (unreadable: "
+                                          f"{type(exc).__name__}: {str(exc)[:80]})") from None
+    if isinstance(data, tuple) and len(data) == 6:      # before the format had a record: results only
+        data = dict(zip(("done", "names", "left_out", "wall", "where", "load"), data), made=None, labels=None)
+    elif not (isinstance(data, dict) and data.get("format") == SAVE_FORMAT and all(k in data for k in SAVE_KEYS)):
+        raise ConfigError("--load", path, f"not a results file written by --save (a pickled {type(data).__name__} "
+                                          "of another shape)")
+    ok = (isinstance(data["done"], list) and all(isinstance(r, matrix.CaseResult) for r in data["done"])
+          and isinstance(data["names"], list) and all(isinstance(n, str) for n in data["names"])
+          and isinstance(data["left_out"], list) and isinstance(data["wall"], (int, float))
+          and isinstance(data["where"], str) and isinstance(data["load"], (int, float))
+          and (data["labels"] is None or isinstance(data["labels"], dict))
+          and (data["made"] is None or isinstance(data["made"], dict)))
+    made = data["made"]
+    if made is not None:
+        ok = ok and data["labels"] is not None and set(made) >= {"matrix", "controllers", "filter", "cases", "overrides"} \
+            and made["matrix"] in ("paper", "extended", "both") \
+            and isinstance(made["controllers"], list) and set(made["controllers"]) <= set(CONTROLLER_NAMES) \
+            and isinstance(made["filter"], list) and all(isinstance(p, str) for p in made["filter"]) \
+            and (made["cases"] is None or isinstance(made["cases"], list)) \
+            and isinstance(made["overrides"], dict) and all(isinstance(v, dict) for v in made["overrides"].values())
+    if not ok:
+        raise ConfigError("--load", path, "not a results file written by --save (its parts have the wrong types)")
+    return data
+
+
+def _made(args, controllers, parts, overrides, names) -> dict:
+    """How a run was made, as a --save file records it."""
+    given = bool(args.case or args.cases)
+    return {"matrix": args.matrix or DEFAULT_MATRIX, "controllers": controllers, "filter": parts,
+            "cases": names if given else None, "overrides": overrides}
+
+
+def _from_file(args, data: dict):
+    """(controllers, parts, overrides, given, matrix, labels) of a loaded run: from its record, any of them
+    also given on the command line checked against it."""
+    path, made = args.load, data["made"]
+    if made is None:    # an old file: what the command line says, checked against its results below
+        controllers = _controllers(args.controllers or DEFAULT_CONTROLLERS)
+        parts = [p for p in (args.filter or "").split(",") if p]
+        overrides = _overrides(args.set, controllers)
+        given = list(args.case) + (load_cases(args.cases) if args.cases else [])
+        which = args.matrix or DEFAULT_MATRIX
+        labels = matrix.labels_for(controllers, overrides, paper_fsmc=(which != "paper" or bool(given))
+                                   and "fsmc" in controllers)
+        return controllers, parts, overrides, given, which, labels, False
+
+    def differs(flag, given_here, recorded):
+        raise ConfigError("--load", path, f"was made with {flag} {recorded}, not {given_here} as given here "
+                                          f"(leave {flag} out to take the file's)")
+    recorded = ",".join(made["controllers"])
+    if args.controllers is not None and set(_controllers(args.controllers)) != set(made["controllers"]):
+        differs("--controllers", args.controllers, recorded)
+    if args.matrix is not None and args.matrix != made["matrix"]:
+        differs("--matrix", args.matrix, made["matrix"])
+    if args.filter is not None and [p for p in args.filter.split(",") if p] != made["filter"]:
+        differs("--filter", repr(args.filter), repr(",".join(made["filter"])))
+    if args.set and _overrides(args.set, made["controllers"]) != made["overrides"]:
+        shown = " ".join(f"{c}.{k}={v}" for c, kv in made["overrides"].items() for k, v in kv.items()) or "none"
+        differs("--set", " ".join(args.set), shown)
+    if args.case or args.cases:
+        source = "--cases" if args.cases and not args.case else "--case"
+        names = matrix.check_cases(list(args.case) + (load_cases(args.cases) if args.cases else []), source)
+        if names != made["cases"]:
+            differs(source, ", ".join(names), ", ".join(made["cases"] or ["none (a matrix)"]))
+    given = made["cases"] or []
+    return made["controllers"], made["filter"], made["overrides"], given, made["matrix"], data["labels"], True
+
+
 def run(args) -> int:
-    parts = [p for p in args.filter.split(",") if p]
-    controllers = args.controllers.split(",")
-    overrides = _overrides(args.set)
+    workers = _workers(args)
+    if args.load is not None:
+        if args.save is not None:
+            raise ConfigError("--save", args.save, "not with --load: nothing runs, the loaded file is the record")
+        data = _load(args.load)
+        controllers, parts, overrides, given, which, labels, recorded = _from_file(args, data)
+        done, names = data["done"], data["names"]
+        expected = {(n, label) for n in names for label in labels}
+        if len(done) != len(expected) or {(r.scenario, r.label) for r in done} != expected:
+            raise ConfigError("--load", args.load, f"its {len(done)} results are not its {len(names)} scenarios × "
+                                                   f"{', '.join(labels)}" + ("" if recorded else
+                                                   " (a file without a record: give the --controllers, --matrix "
+                                                   "and --filter or --case it was run with)"))
+        why_not = None if recorded else "the file does not record how it was made"
+        return judge(args, labels, done, names, data["left_out"], data["wall"], data["where"], data["load"], parts,
+                     given, which, controllers, overrides, why_not)
+    controllers = _controllers(args.controllers or DEFAULT_CONTROLLERS)
+    which = args.matrix or DEFAULT_MATRIX
+    parts = [p for p in (args.filter or "").split(",") if p]
+    overrides = _overrides(args.set, controllers)
     given = list(args.case) + (load_cases(args.cases) if args.cases else [])
-    extended = args.matrix != "paper" or bool(given)
+    extended = which != "paper" or bool(given)
     labels = matrix.labels_for(controllers, overrides, paper_fsmc=extended and "fsmc" in controllers)
-    if args.load:
-        with open(args.load, "rb") as f:
-            done, names, left_out, wall, where, load = pickle.load(f)
-        return judge(args, labels, done, names, left_out, wall, where, load, parts, given)
+    if args.save is not None:
+        _check_save(args.save)
     load = os.getloadavg()[0]
-    with sweep.Sweep(args.workers or args.jobs, args.scheduler) as pool:
+    with sweep.Sweep(workers, args.scheduler) as pool:
         left_out: list = []
         if given:
             names = matrix.check_cases(given, "--cases" if args.cases and not args.case else "--case")
         else:
-            names = matrix.paper_names(parts) if args.matrix in ("paper", "both") else []
-            if args.matrix in ("extended", "both"):
+            names = matrix.paper_names(parts) if which in ("paper", "both") else []
+            if which in ("extended", "both"):
                 kept, left_out = matrix.extended_matrix(pool)
                 names += [n for n in kept if all(p in n for p in parts)]
+            if not names:
+                raise ConfigError("--filter", args.filter, "no scenario matches")
         jobs = matrix.tasks(names, labels)
         started = time.perf_counter()
         done = pool.map(matrix.run_task, jobs, desc=f"{len(names)} scenarios × {len(labels)}")
         wall, where = time.perf_counter() - started, pool.where
-    if args.save:
-        with open(args.save, "wb") as f:
-            pickle.dump((done, names, left_out, wall, where, load), f)
-    return judge(args, labels, done, names, left_out, wall, where, load, parts, given)
+    unsaved = None
+    if args.save is not None:
+        record = {"format": SAVE_FORMAT, "made": _made(args, controllers, parts, overrides, names), "labels": labels,
+                  "done": done, "names": names, "left_out": left_out, "wall": wall, "where": where, "load": load}
+        try:
+            _save(args.save, record)
+        except (OSError, pickle.PicklingError) as exc:
+            unsaved = ConfigError("--save", args.save, f"could not write it ({getattr(exc, 'strerror', None) or exc}): "
+                                                       "the results printed above are not kept")
+    code = judge(args, labels, done, names, left_out, wall, where, load, parts, given, which, controllers, overrides)
+    if unsaved is not None:
+        raise unsaved
+    if args.save is not None:
+        print(f"saved to {args.save} (--load {args.save} judges it again)")
+    return code
 
 
-def judge(args, labels, done, names, left_out, wall, where, load, parts, given) -> int:
-    controllers = [c for c in labels if c != "fsmc-paper"]
-    extended = args.matrix != "paper" or bool(given)
+def _not_the_doc(which, controllers, parts, overrides, given, names) -> str | None:
+    """Why this run is not the one docs/*.md describes (None: it is): the whole matrix, ctc, smc and fsmc,
+    the shipped gains."""
+    if given:
+        return "a run of --case/--cases, not a matrix"
+    why = []
+    if parts:
+        why.append(f"--filter {','.join(parts)}")
+    if set(controllers) != set(CONTROLLER_NAMES):
+        why.append(f"--controllers {','.join(controllers)}")
+    if any(overrides.values()):
+        why.append("--set " + " ".join(f"{c}.{k}={v}" for c, kv in overrides.items() for k, v in kv.items()))
+    if not parts and which in ("paper", "both") and not set(scenario_names()) <= set(names):
+        why.append("not every paper scenario")
+    return ", ".join(why) or None
+
+
+def judge(args, labels, done, names, left_out, wall, where, load, parts, given, which, controllers, overrides,
+          why_not=None) -> int:
+    extended = which != "paper" or bool(given)
     results = {(r.scenario, r.label): r for r in done}
     speeds = {c: [r.realtime for r in done if r.label == c and r.metrics and math.isfinite(r.realtime)
                   and load_scenario(r.scenario).dt_s == 0.001] for c in labels}
+    doc = "docs/extended-benchmark.md" if extended else "docs/paper-benchmark.md"
+    why_not = why_not or _not_the_doc(which, controllers, parts, overrides, given, names)
+    write = not args.no_write and why_not is None
+    if not args.no_write and why_not is not None:
+        what = "the loaded run" if args.load is not None else "this run"
+        note = f"not writing {doc}: {what} is not the one it describes ({why_not}), as with --no-write"
 
     if not extended:
         metrics = {k: r.metrics for k, r in results.items()}
@@ -185,10 +401,13 @@ def judge(args, labels, done, names, left_out, wall, where, load, parts, given) 
         for c in controllers:
             misses = shortfalls(metrics, c)
             print(f"{c}: {len(misses)} shortfalls" + "".join(f"\n    {m}" for m in misses[:8]))
-        print(f"{len(done)} runs in {wall:.0f} s on {where}; 1 ms runs at median "
-              + ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v) + " real time per process")
-        if not args.no_write and not parts:
+        rates = ", ".join(f"{c} {np.median(v):.0f}×" for c, v in speeds.items() if v)
+        print(f"{len(done)} runs in {wall:.0f} s on {where}; "
+              + (f"1 ms runs at median {rates} real time per process" if rates else "no 1 ms runs"))
+        if write:
             write_doc(metrics, controllers, table, checks, speeds, wall, where, load)
+        elif not args.no_write:
+            print(note)
         return 0
 
     checks = matrix.targets(results, names)
@@ -203,8 +422,10 @@ def judge(args, labels, done, names, left_out, wall, where, load, parts, given) 
               + "".join(f"\n    {n}: {'; '.join(m)}" for n, m in misses[:6]))
     print(f"{len(done)} runs ({len(extended_names)} extended, {len(names) - len(extended_names)} paper scenarios) "
           f"in {wall:.0f} s on {where}; {len(left_out)} candidates left out")
-    if not args.no_write and not parts and not given:
-        extended_doc.write(results, names, labels, checks, left_out, wall, where, load, args.matrix)
+    if write:
+        extended_doc.write(results, names, labels, checks, left_out, wall, where, load, which)
+    elif not args.no_write:
+        print(note)
     return 0
 
 

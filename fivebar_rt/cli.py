@@ -385,7 +385,7 @@ def add_identify(sub) -> None:
 def cmd_check_config(args) -> int:
     """Every file checked, one line each; exit 2 if any is bad. A daemon file gets `run`'s own rules."""
     from .config import load_yaml
-    from .control.build import load_controllers
+    from .control.build import inert_options, load_controllers
     from .daemon_config import check_path, load_daemon_config
     from .model import load_robot_config
     from .scenario import load_scenario
@@ -397,28 +397,40 @@ def cmd_check_config(args) -> int:
             check_path(config)
         except TrajectoryError as exc:          # `run` refuses it with exit 4 before the drives are touched
             raise ConfigError(file, "trajectory.path", str(exc)) from None
+        return inert_options(config.controllers)
 
-    # (keys any of which marks the kind, kind, loader): the first match decides, so that a file
-    # missing one of its keys is told which.
+    def controllers(file) -> list[str]:
+        return inert_options(load_controllers(file))
+
+    def checked(load):
+        """A loader whose config has nothing to note."""
+        def check(file) -> list[str]:
+            load(file)
+            return []
+        return check
+
+    # (keys any of which marks the kind, kind, loader returning its notes): the first match decides, so
+    # that a file missing one of its keys is told which.
     loaders = (
         ({"drive_profile", "bus", "axes", "loop", "trajectory", "safety"},
          "daemon, with its robot, controllers and drive profile", daemon),
-        ({"robot", "motors"}, "robot", load_robot_config),
-        ({"ctc", "smc", "fsmc", "estimator"}, "controllers", load_controllers),
-        ({"paths", "figures", "modifiers", "offsets_m"}, "scenario matrix", _check_scenario_matrix),
-        ({"name", "path"}, "scenario", load_scenario),
-        ({"sets", "rules"}, "fuzzy system", _load_fuzzy),
+        ({"robot", "motors"}, "robot", checked(load_robot_config)),
+        ({"ctc", "smc", "fsmc", "estimator"}, "controllers", controllers),
+        ({"paths", "figures", "modifiers", "offsets_m"}, "scenario matrix", checked(_check_scenario_matrix)),
+        ({"name", "path"}, "scenario", checked(load_scenario)),
+        ({"sets", "rules"}, "fuzzy system", checked(_load_fuzzy)),
     )
     bad = 0
     for file in args.files:
         try:
-            _regular_file(file)
             data = load_yaml(file)
             keys = set(data) if isinstance(data, dict) else set()
             for marks, kind, loader in loaders:
                 if marks & keys:
-                    loader(file)
+                    notes = loader(file)
                     print(f"{file}: ok ({kind})")
+                    for line in notes:   # accepted, but a switch that does nothing is told
+                        print(f"{file}: note: {line}")
                     break
             else:
                 raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a "
@@ -429,20 +441,6 @@ def cmd_check_config(args) -> int:
             bad += 1
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)
     return EXIT_USAGE if bad else 0
-
-
-def _regular_file(file) -> None:
-    """A FIFO, device or socket is refused before it is opened (reading a FIFO blocks until a writer comes).
-    Only the files named on the command line: the files a config refers to are opened by config.load_yaml,
-    which would need the same test to refuse them."""
-    import os
-    import stat
-    try:
-        mode = os.stat(file).st_mode
-    except OSError:
-        return                          # load_yaml says why it cannot be read
-    if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
-        raise ConfigError(str(file), "", "not a regular file (a FIFO, device or socket): expected a YAML file")
 
 
 def _check_scenario_matrix(path):
@@ -467,8 +465,8 @@ def add_check_config(sub) -> None:
 def cmd_run(args) -> int:
     import dataclasses
 
-    from .control.build import CONTROLLER_NAMES
-    from .daemon_config import check_daemon_config
+    from .control.build import CONTROLLER_NAMES, inert_options
+    from .daemon_config import check_daemon_config, load_daemon_config
     from .fieldbus import override_bus
     from .loop import CONFIGURED, run
     from .scenario import load_scenario
@@ -479,7 +477,7 @@ def cmd_run(args) -> int:
     scenario = load_scenario(args.scenario) if args.scenario is not None else None
     # The overrides go in first and the daemon's rules are checked once, on what will run: a file's
     # rate outside its law's range is no reason to refuse `--rate` inside it.
-    file_config = _load_daemon_config_unchecked(args.config)
+    file_config = load_daemon_config(args.config, check=False)   # checked below, after the overrides
     config, plant = file_config, None
     # what the command line changed, for messages: (its name as the loop rate or None, its name,
     # a hint, the config without that change)
@@ -520,27 +518,13 @@ def cmd_run(args) -> int:
         raise _blamed(exc, config, undo, check_daemon_config) from None
     if scenario is not None:
         console.err(_scenario_note(scenario, config, args))
+    for line in inert_options(config.controllers):
+        if line.startswith(f"{config.controller}."):   # the law that runs: the journal tells what does nothing
+            console.err(f"fivebar-rt: note: {line}")
     outcome, summary = run(config, sim=args.sim, plant=plant, duration_s=args.duration,
                            log_path=args.log or config.log.path, socket_path=args.socket or CONFIGURED)
     console.out(summary)        # a closed stdout costs the summary line, never the run's exit code
     return outcome.exit_code
-
-
-def _load_daemon_config_unchecked(path):
-    """The daemon config with each file's own checks, without `check_daemon_config`'s rules between keys.
-
-    `load_daemon_config` runs those rules on the file as written; `run` needs them on the config after
-    its overrides (--rate, --controller, --scenario), and checks it itself. daemon_config has no loader
-    without the check yet, so its call is skipped for the duration of this load (single-threaded CLI).
-    """
-    from . import daemon_config
-
-    check = daemon_config.check_daemon_config
-    daemon_config.check_daemon_config = lambda config: None
-    try:
-        return daemon_config.load_daemon_config(path)
-    finally:
-        daemon_config.check_daemon_config = check
 
 
 def _blamed(exc: ConfigError, config, undo, check) -> Exception:

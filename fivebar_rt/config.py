@@ -17,8 +17,10 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import math
+import os
 import re
 import reprlib
+import stat
 import types
 import typing
 from collections.abc import Mapping
@@ -175,6 +177,10 @@ def load_yaml(path: str | Path) -> Any:
     """Read one YAML document; unreadable, oversized, unparsable or refused files are ConfigErrors."""
     path = Path(path)
     try:
+        # a FIFO, device or socket is refused before it is opened: reading a FIFO blocks until a writer comes
+        mode = os.stat(path).st_mode
+        if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):   # (a directory: open() says so below)
+            raise ConfigError(str(path), "", "not a regular file (a FIFO, device or socket): expected a YAML file")
         with open(path, "rb") as f:
             raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:

@@ -132,7 +132,9 @@ class DaemonConfig:
         return dataclasses.replace(self, **changes)
 
 
-def load_daemon_config(path: str | Path) -> DaemonConfig:
+def load_daemon_config(path: str | Path, check: bool = True) -> DaemonConfig:
+    """The daemon file with the files it names, each checked by its own rules; `check`: and by
+    `check_daemon_config`'s rules between keys (`run` checks those itself, after its command-line overrides)."""
     path = Path(path)
     raw = from_mapping(_DaemonFile, load_yaml(path), path)
     here = path.parent
@@ -150,7 +152,8 @@ def load_daemon_config(path: str | Path) -> DaemonConfig:
         operator=_resolved(raw.operator, here),
         robot_source=str(here / raw.robot), controllers_source=str(here / raw.controllers),
     )
-    check_daemon_config(config)
+    if check:
+        check_daemon_config(config)
     return config
 
 

@@ -6,6 +6,7 @@ command line or memory run `fivebar-rt` for real, the memory ones under `prlimit
 """
 import dataclasses
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -345,3 +346,13 @@ def test_a_fuzzy_system_with_too_many_sets_is_refused():
             "conjunction": "min", "implication": "min", "aggregation": "max", "defuzzification": "centroid"}
     with pytest.raises(ConfigError, match=r"f\.yaml: sets: expected 2\.\.15 sets, got 16"):
         FuzzySystem.from_mapping(data, "f.yaml")
+
+
+def test_a_fifo_named_by_a_config_is_refused_without_waiting_for_a_writer(tmp_path):
+    daemon = config_copy(tmp_path)
+    os.mkfifo(tmp_path / "robot.fifo")
+    daemon.write_text(daemon.read_text().replace("robot: robot.yaml", "robot: robot.fifo"))
+    with pytest.raises(ConfigError) as err:   # before: open() blocked until a writer came
+        load_daemon_config(daemon)
+    assert str(err.value) == (f"{daemon}: robot: 'robot.fifo': not a regular file (a FIFO, device or socket): "
+                              "expected a YAML file")

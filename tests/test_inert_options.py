@@ -4,6 +4,9 @@
 held here by a closed loop: with the option's dependency off, switching the option on or off gives
 the same torques bit for bit, while with the dependency on it changes them (so the check can fail).
 """
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -59,3 +62,31 @@ def test_with_its_dependency_on_the_option_acts(option, on, off, without):
     # the shipped gains have every dependency on
     on_run, off_run = _torques("fsmc", {option: on}, option), _torques("fsmc", {option: off}, option)
     assert np.abs(on_run - off_run).max() > 1e-3
+
+
+def _copy_config(tmp_path, edit):
+    for f in CONFIG_DIR.glob("*.yaml"):
+        (tmp_path / f.name).write_text(f.read_text())
+    daemon = tmp_path / "fivebar.yaml"
+    daemon.write_text(daemon.read_text().replace("drive_profile: ../drivers",
+                                                 f"drive_profile: {CONFIG_DIR.parent / 'drivers'}"))
+    controllers = tmp_path / "controllers.yaml"
+    text = controllers.read_text()
+    assert edit[0] in text
+    controllers.write_text(text.replace(edit[0], edit[1]))
+    return daemon, controllers
+
+
+def test_check_config_and_run_name_an_inert_option_and_accept_the_file(tmp_path):
+    daemon, controllers = _copy_config(tmp_path, ("  approach_fit: true", "  approach_fit: false"))
+    cli = [sys.executable, "-m", "fivebar_rt.cli"]
+    checked = subprocess.run([*cli, "check-config", str(controllers), str(daemon)], capture_output=True, text=True,
+                             timeout=120)
+    assert checked.returncode == 0, checked.stderr
+    notes = [line for line in checked.stdout.splitlines() if ": note: " in line]
+    assert notes == [f"{f}: note: {law}.start_wait: has no effect without {law}.approach_fit"
+                     for f in (controllers, daemon) for law in ("smc", "fsmc")]
+    ran = subprocess.run([*cli, "run", "--sim", "--config", str(daemon), "--duration", "0.2",
+                          "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0, ran.stderr
+    assert ran.stderr.splitlines()[0] == "fivebar-rt: note: fsmc.start_wait: has no effect without fsmc.approach_fit"

@@ -205,6 +205,8 @@ def cmd_replay(args) -> int:
         write_csv,
     )
 
+    if args.closed_loop and (args.plot or args.csv):   # it prints its metrics table only
+        raise UserError(f"{'--plot' if args.plot else '--csv'} does not go with --closed-loop (it prints a table)")
     _need_plot(args)
     plot = _plot_file(args.plot) if args.plot else None       # before the log is read
     csv = _output_file("--csv", args.csv) if args.csv else None

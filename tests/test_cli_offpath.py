@@ -190,7 +190,10 @@ def test_simulate_prints_the_plot_file_it_wrote(tmp_path):
     (("--plot", "x.csv"), "--plot x.csv: unsupported format .csv"),
     (("--csv", "dir"), "--csv dir: is a directory"),
     (("--csv", "LOG"), "is an MCAP log: not overwriting what was recorded"),
-], ids=["csv-nodir", "plot-nodir", "plot-format", "csv-dir", "csv-onto-the-log"])
+    (("--closed-loop", "--plot", "x.png"), "--plot does not go with --closed-loop (it prints a table)"),
+    (("--closed-loop", "--csv", "x.csv"), "--csv does not go with --closed-loop (it prints a table)"),
+], ids=["csv-nodir", "plot-nodir", "plot-format", "csv-dir", "csv-onto-the-log", "closed-loop-plot",
+        "closed-loop-csv"])
 def test_replay_refuses_an_output_before_it_reads_the_log(tmp_path, short_log, args, expected):
     (tmp_path / "dir").mkdir()
     before = short_log.read_bytes()

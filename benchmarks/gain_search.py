@@ -35,7 +35,7 @@ import yaml
 
 from fivebar_rt import matrix, sweep
 from fivebar_rt.config import ConfigError
-from fivebar_rt.control.build import CONTROLLER_NAMES, with_overrides
+from fivebar_rt.control.build import CONTROLLER_NAMES, parse_override, with_overrides
 from fivebar_rt.extended import load_cases
 
 # The gains searched by default and their ranges (log-space steps: every bound positive). Keys a law does
@@ -94,7 +94,7 @@ def _fixed(pairs: list[str], controller: str) -> dict[str, str]:
     """--set KEY=VALUE or NAME.KEY=VALUE, NAME the searched controller: {KEY: VALUE}."""
     fixed = {}
     for pair in pairs:
-        name, key, value = sweep.parse_set(pair, f"KEY=VALUE or {controller}.KEY=VALUE, e.g. --set kf_nm=3")
+        name, key, value = parse_override(pair, f"KEY=VALUE or {controller}.KEY=VALUE, e.g. --set kf_nm=3")
         if name not in (None, controller):
             raise sweep.SweepError(f"--set {pair!r}: {name} is not the searched controller (--controller {controller})")
         fixed[key] = value

@@ -32,7 +32,7 @@ import numpy as np
 
 from fivebar_rt import matrix, sweep
 from fivebar_rt.config import CONFIG_DIR, ConfigError
-from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers
+from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers, parse_override
 from fivebar_rt.extended import load_cases
 from fivebar_rt.model import load_robot_config
 from fivebar_rt.replay import plot_run
@@ -50,7 +50,7 @@ def _overrides(pairs, controllers):
     """--set CTL.KEY=VALUE, CTL one of --controllers: {CTL: {KEY: VALUE}}."""
     by_controller = {}
     for pair in pairs:
-        name, gain, value = sweep.parse_set(pair, "CTL.KEY=VALUE, e.g. --set fsmc.kf_nm=3.5")
+        name, gain, value = parse_override(pair, "CTL.KEY=VALUE, e.g. --set fsmc.kf_nm=3.5")
         if name is None:
             raise sweep.SweepError(f"--set {pair!r}: expected CTL.KEY=VALUE with CTL the controller "
                                    f"({', '.join(CONTROLLER_NAMES)}), e.g. --set fsmc.{gain}={value}")

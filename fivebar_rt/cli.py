@@ -189,6 +189,7 @@ def add_simulate(sub) -> None:
 # --- replay --------------------------------------------------------------------------------
 def cmd_replay(args) -> int:
     """Exit 0; 1 (EXIT_FAILED) when --rerun does not reproduce the logged torques; 2 for bad input."""
+    from .control.build import parse_override
     from .replay import (
         SUMMARY_FIELDS,
         load_log,
@@ -210,7 +211,7 @@ def cmd_replay(args) -> int:
     _need_plot(args)
     plot = _plot_file(args.plot) if args.plot else None       # before the log is read
     csv = _output_file("--csv", args.csv) if args.csv else None
-    sets = [_parse_set(text) for text in args.set or ()]
+    sets = [parse_override(text) for text in args.set or ()]
     names = list(dict.fromkeys(args.controller or ()))
     reading = _progress(f"reading {' '.join(map(str, args.files))}")   # the reader reports no progress:
     if reading is not None:                                              # a label, cleared when done
@@ -271,21 +272,6 @@ def cmd_replay(args) -> int:
             rows = write_csv(log, csv, progress=_progress("csv"))
         print(f"csv written to {csv} ({rows} rows, {len(log.fields)} fields)")
     return code
-
-
-def _parse_set(text: str) -> tuple[str | None, str, str]:
-    """`[NAME.]KEY=VALUE` -> (NAME or None, KEY, VALUE)."""
-    from .control.build import CONTROLLER_NAMES
-    key, sep, value = text.partition("=")
-    key = key.strip()
-    if not sep or not key or not value.strip():
-        raise UserError(f"--set {text!r}: expected KEY=VALUE or NAME.KEY=VALUE, e.g. --set k_nm=3 or --set smc.k_nm=3")
-    target, dot, rest = key.partition(".")
-    if dot:
-        if target not in CONTROLLER_NAMES:
-            raise UserError(f"--set {text!r}: {target!r} is not a controller ({', '.join(CONTROLLER_NAMES)})")
-        return target, rest, value.strip()
-    return None, key, value.strip()
 
 
 def add_replay(sub) -> None:

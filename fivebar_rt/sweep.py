@@ -174,25 +174,6 @@ def check_scheduler(address: str | None) -> str | None:
     return address
 
 
-def parse_set(text: str, forms: str = "KEY=VALUE or NAME.KEY=VALUE, e.g. --set kf_nm=3 or --set fsmc.kf_nm=3"
-              ) -> tuple[str | None, str, str]:
-    """`[NAME.]KEY=VALUE` -> (NAME or None, KEY, VALUE), as `fivebar-rt replay --set` reads it: NAME must be a
-    controller (as spelt in config/controllers.yaml, lower case), else SweepError naming the argument."""
-    from .control.build import CONTROLLER_NAMES
-    key, sep, value = text.partition("=")
-    key = key.strip()
-    if not sep or not key or not value.strip():
-        raise SweepError(f"--set {text!r}: expected {forms}")
-    target, dot, rest = key.partition(".")
-    if dot:
-        if target not in CONTROLLER_NAMES:
-            raise SweepError(f"--set {text!r}: {target!r} is not a controller ({', '.join(CONTROLLER_NAMES)})")
-        if not rest:
-            raise SweepError(f"--set {text!r}: expected {forms}")
-        return target, rest, value.strip()
-    return None, key, value.strip()
-
-
 def add_arguments(parser) -> None:
     """`--workers N` and `--scheduler ADDRESS`, as every sweep script takes them."""
     parser.add_argument("--workers", type=int, default=None,

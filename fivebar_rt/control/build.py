@@ -33,6 +33,24 @@ def inert_options(config: ControllersConfig) -> list[str]:
     return [line for name in ("smc", "fsmc") for line in getattr(config, name).inert(name)]
 
 
+def parse_override(text: str, forms: str = "KEY=VALUE or NAME.KEY=VALUE, e.g. --set k_nm=3 or --set smc.k_nm=3"
+                   ) -> tuple[str | None, str, str]:
+    """`--set [NAME.]KEY=VALUE` -> (NAME or None, KEY, VALUE); NAME must be a controller as spelt in
+    config/controllers.yaml (lower case). Anything else is one ConfigError naming the argument."""
+    key, sep, value = text.partition("=")
+    key, value = key.strip(), value.strip()
+    if not sep or not key or not value:
+        raise ConfigError(f"--set {text!r}", "", f"expected {forms}")
+    target, dot, rest = key.partition(".")
+    if not dot:
+        return None, key, value
+    if target not in CONTROLLER_NAMES:
+        raise ConfigError(f"--set {text!r}", "", f"{target!r} is not a controller ({', '.join(CONTROLLER_NAMES)})")
+    if not rest:
+        raise ConfigError(f"--set {text!r}", "", f"expected {forms}")
+    return target, rest, value
+
+
 def with_overrides(config: ControllersConfig, name: str, overrides: dict[str, str], source="--set"):
     """A copy with `key=value` overrides of one controller's gains (replay what-ifs)."""
     import dataclasses

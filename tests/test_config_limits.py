@@ -197,9 +197,11 @@ def test_nesting_is_bounded(tmp_path):
 def test_plain_scalars_are_typed_by_yaml_1_2_not_1_1(tmp_path):
     """YAML 1.1's surprises are strings or decimal here: base 60, yes/no/on/off, a leading-zero octal."""
     f = tmp_path / "t.yaml"
-    f.write_text("a: 1:00\nb: off\nc: yes\nd: 010\ne: 0o17\nf: 0x3e8\ng: True\nh: ~\ni: 2026-12-17\nj: .inf\n")
+    f.write_text("a: 1:00\nb: off\nc: yes\nd: 010\ne: 0o17\nf: 0x3e8\ng: True\nh: ~\ni: 2026-12-17\nj: .inf\n"
+                 "k: 1_000.5\nl: ._\nm: 0x_\nn: 1__0\n")
     assert load_yaml(f) == {"a": "1:00", "b": "off", "c": "yes", "d": 10, "e": 15, "f": 1000, "g": True, "h": None,
-                            "i": "2026-12-17", "j": math.inf}
+                            "i": "2026-12-17", "j": math.inf, "k": 1000.5,
+                            "l": "._", "m": "0x_", "n": "1__0"}   # underscores only between digits: not numbers
     daemon = config_copy(tmp_path, "loop.rate_hz", "1:00")
     with pytest.raises(ConfigError) as err:
         load_daemon_config(daemon)

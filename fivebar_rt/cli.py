@@ -717,12 +717,13 @@ def add_stop(sub) -> None:
 
 
 def cmd_calibrate(args) -> int:
-    from .daemon_config import load_daemon_config
+    from .daemon_config import check_daemon_config, load_daemon_config
     from .fieldbus import open_bus, override_bus
     from .ops.calibration import CalibrationError, calibrate_and_save, daemon_answering
     from .safety import FaultClass
 
-    config = load_daemon_config(args.config)
+    config = load_daemon_config(args.config, check=False)
+    check_daemon_config(config, law=False)   # no control law runs: its stable rates do not apply
     if args.bus:
         config = config.replace(bus=override_bus(config.bus, args.bus))
     if not args.sim:
@@ -769,10 +770,11 @@ def add_simdrive(sub) -> None:
 
 
 def cmd_bus_budget(args) -> int:
-    from .daemon_config import load_daemon_config
+    from .daemon_config import check_daemon_config, load_daemon_config
     from .fieldbus import profile_budget
 
-    config = load_daemon_config(args.config)
+    config = load_daemon_config(args.config, check=False)
+    check_daemon_config(config, law=False)   # a bus load at --rate, no control law: its stable rates do not apply
     rate = args.rate or config.loop.rate_hz
     bitrate = int(config.bus.get("bitrate", 1_000_000))
     p = config.profile

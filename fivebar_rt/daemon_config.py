@@ -168,12 +168,14 @@ def _referenced(path: Path, key: str, name: str, load):
         raise
 
 
-def check_daemon_config(config: DaemonConfig) -> None:
+def check_daemon_config(config: DaemonConfig, law: bool = True) -> None:
     """The rules between keys (and files) of a loaded daemon config: ConfigError naming file:key.
 
     Each file's own keys were checked against their declared ranges when it was
-    loaded; these need two or more of them. `load_daemon_config` runs this, and
-    `run` again after its command-line overrides (--rate, --scenario, ...).
+    loaded; these need two or more of them. `load_daemon_config` runs this; `run`
+    runs it on the config after its command-line overrides (--rate, --scenario, ...).
+    `law=False`: without the rule between the loop rate and the law's stable range,
+    for the commands that run no control law (calibrate, bus-budget).
     """
     src, motors, torque = config.source, config.robot.motors, config.profile.torque
     robot_src = config.robot_source or src
@@ -203,7 +205,7 @@ def check_daemon_config(config: DaemonConfig) -> None:
             raise ConfigError(ctl_src, key, f"expected at most motors.torque_limit_nm ({motors.torque_limit_nm:g} "
                               f"N·m): a larger gain only saturates, got {gain:g}")
     low, high = getattr(c, config.controller).stable_rate_hz
-    if not low <= rate <= high:
+    if law and not low <= rate <= high:
         raise ConfigError(src, "loop.rate_hz", f"expected {low:g}..{high:g} Hz, the rates at which {ctl_src}'s "
                           f"{config.controller} gains were shown to track ({config.controller}.stable_rate_hz, "
                           f"benchmarks/bench_rates.py), got {rate:g}")

@@ -59,6 +59,17 @@ def test_rate_inside_the_laws_range_runs_though_the_files_rate_is_outside_it(tmp
     assert "cycles: " in done.stdout and " at 500 Hz, tracked 0.30 s" in done.stdout
 
 
+def test_commands_that_run_no_law_take_a_file_whose_rate_is_outside_the_laws_range(tmp_path):
+    config = narrowed(tmp_path, "fsmc", "[250.0, 900.0]")   # docs/operator.md's exported site config
+    budget = cli("bus-budget", "--config", config, "--rate", "500")
+    assert budget.returncode == 0, budget.stderr
+    assert "500 Hz" in budget.stdout
+    out = tmp_path / "calibration.yaml"
+    calibrated = cli("calibrate", "--sim", "--config", config, "--output", out, timeout=300)
+    assert calibrated.returncode == 0, calibrated.stderr   # before: refused by the fsmc gains' stable rates
+    assert out.read_text().strip()
+
+
 @pytest.mark.parametrize("rate, expected", [
     ("50", "--rate 50 (loop.rate_hz): expected a rate in [100, 4000] Hz, got 50"),
     ("200", "--rate 200 (loop.rate_hz): expected 250..900 Hz, the rates at which"),

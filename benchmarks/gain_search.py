@@ -140,8 +140,8 @@ def search(pool, names, controller, base: dict[str, float], fixed: dict[str, str
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--controller", choices=CONTROLLER_NAMES, required=True)
-    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default="paper")
-    parser.add_argument("--filter", default="", help="only scenarios whose name contains all these comma-separated parts")
+    parser.add_argument("--matrix", choices=("paper", "extended", "both"), default=None, help="(default: paper)")
+    parser.add_argument("--filter", default=None, help="only scenarios whose name contains all these comma-separated parts")
     parser.add_argument("--case", action="append", default=[], metavar="KEY=VALUE,...",
                         help="search over this extended case (instead of a matrix); repeatable")
     parser.add_argument("--cases", metavar="FILE.yaml", help="search over the extended cases of this YAML file")
@@ -181,15 +181,19 @@ def run(args) -> int:
         if unknown:
             raise ConfigError("--only", ",".join(unknown), f"not among the searched gains ({', '.join(ranges)})")
         ranges = {k: ranges[k] for k in keep}
-    parts = [p for p in args.filter.split(",") if p]
+    if (args.case or args.cases) and (args.filter is not None or args.matrix is not None):
+        raise ConfigError("--case" if args.case else "--cases", "", f"runs the cases it names: "
+                          f"{'--filter' if args.filter is not None else '--matrix'} goes with a matrix, not with it")
+    parts = [p for p in (args.filter or "").split(",") if p]
     given = list(args.case) + (load_cases(args.cases) if args.cases else [])
+    which = args.matrix or "paper"
     started = time.perf_counter()
     with sweep.Sweep(args.workers, args.scheduler) as pool:
         if given:
             names = matrix.check_cases(given)
         else:
-            names = matrix.paper_names(parts) if args.matrix in ("paper", "both") else []
-            if args.matrix in ("extended", "both"):
+            names = matrix.paper_names(parts) if which in ("paper", "both") else []
+            if which in ("extended", "both"):
                 names += [n for n in matrix.extended_matrix(pool)[0] if all(p in n for p in parts)]
         if not names:
             raise ConfigError("--filter", args.filter, "no scenario matches")

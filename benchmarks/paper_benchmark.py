@@ -8,9 +8,9 @@
 
 Cases run as independent tasks through fivebar_rt/sweep.py: local processes (--workers, default the CPU
 count) or a Dask cluster (--scheduler). Writes docs/paper-benchmark.md (--matrix paper) or
-docs/extended-benchmark.md (extended, both), with plots in docs/img/, only from the run those docs describe:
-the whole matrix, ctc, smc and fsmc, the shipped gains (no --filter, --case, --set or fewer --controllers;
-another run says in one line that it writes nothing). --save keeps a run with how it was made (matrix,
+docs/extended-benchmark.md (--matrix both), with plots in docs/img/, only from the run those docs describe:
+the whole matrix, ctc, smc and fsmc, the shipped gains (no --filter, --case, --set or fewer --controllers, not
+--matrix extended alone; another run says in one line that it writes nothing). --save keeps a run with how it was made (matrix,
 controllers, filter or cases, overrides); --load judges it again, taking those from the file.
 """
 from __future__ import annotations
@@ -270,7 +270,7 @@ def _from_file(args, data: dict):
     also given on the command line checked against it."""
     path, made = args.load, data["made"]
     if made is None:    # an old file: what the command line says, checked against its results below
-        controllers = _controllers(args.controllers or DEFAULT_CONTROLLERS)
+        controllers = _controllers(args.controllers if args.controllers is not None else DEFAULT_CONTROLLERS)
         parts = [p for p in (args.filter or "").split(",") if p]
         overrides = _overrides(args.set, controllers)
         given = list(args.case) + (load_cases(args.cases) if args.cases else [])
@@ -318,7 +318,10 @@ def run(args) -> int:
         why_not = None if recorded else "the file does not record how it was made"
         return judge(args, labels, done, names, data["left_out"], data["wall"], data["where"], data["load"], parts,
                      given, which, controllers, overrides, why_not)
-    controllers = _controllers(args.controllers or DEFAULT_CONTROLLERS)
+    if (args.case or args.cases) and (args.filter is not None or args.matrix is not None):
+        raise ConfigError("--case" if args.case else "--cases", "", f"runs the cases it names: "
+                          f"{'--filter' if args.filter is not None else '--matrix'} goes with a matrix, not with it")
+    controllers = _controllers(args.controllers if args.controllers is not None else DEFAULT_CONTROLLERS)
     which = args.matrix or DEFAULT_MATRIX
     parts = [p for p in (args.filter or "").split(",") if p]
     overrides = _overrides(args.set, controllers)
@@ -374,6 +377,8 @@ def _not_the_doc(which, controllers, parts, overrides, given, names) -> str | No
         why.append("--set " + " ".join(f"{c}.{k}={v}" for c, kv in overrides.items() for k, v in kv.items()))
     if not parts and which in ("paper", "both") and not set(scenario_names()) <= set(names):
         why.append("not every paper scenario")
+    if which == "extended":   # docs/extended-benchmark.md describes both matrices (567 cases)
+        why.append("--matrix extended (the doc is of --matrix both)")
     return ", ".join(why) or None
 
 

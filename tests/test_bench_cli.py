@@ -253,3 +253,35 @@ def test_gain_search_refuses_absurd_worker_counts():
     line = _refused(_run("gain_search", "--controller", "fsmc", "--case", CASE, "--workers", "100000"), "gain_search",
                     "--workers: expected at most")
     assert f"at most {sweep.max_workers()} (8 × the {os.cpu_count()} CPUs)" in line
+
+
+@pytest.mark.parametrize("script, args, words", [
+    ("paper_benchmark", ["--controllers", "", "--no-write"], ["--controllers: ''"]),   # before: every controller ran
+    ("paper_benchmark", ["--case", CASE, "--filter", "fig5", "--no-write"], ["--case: runs the cases", "--filter"]),
+    ("paper_benchmark", ["--case", CASE, "--matrix", "both", "--no-write"], ["--case: runs the cases", "--matrix"]),
+    ("gain_search", ["--controller", "fsmc", "--case", CASE, "--filter", "fig5"], ["--case: runs the cases", "--filter"]),
+    ("gain_search", ["--controller", "fsmc", "--case", CASE, "--matrix", "both"], ["--case: runs the cases", "--matrix"]),
+], ids=["bench-empty-controllers", "bench-case-filter", "bench-case-matrix", "search-case-filter", "search-case-matrix"])
+def test_an_argument_that_would_go_unused_or_mean_everything_is_refused(script, args, words):
+    _refused(_run(script, *args), script, *words)
+
+
+def test_only_the_runs_the_docs_describe_write_them():
+    """docs/paper-benchmark.md is of --matrix paper, docs/extended-benchmark.md of --matrix both: whole matrices,
+    ctc, smc and fsmc, the shipped gains."""
+    import importlib.util
+
+    from fivebar_rt.scenario import scenario_names
+    sys.path.insert(0, str(ROOT / "benchmarks"))   # the script imports its sibling extended_doc
+    try:
+        spec = importlib.util.spec_from_file_location("paper_benchmark", ROOT / "benchmarks" / "paper_benchmark.py")
+        bench = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    every, paper = ["ctc", "smc", "fsmc"], scenario_names()
+    assert bench._not_the_doc("paper", every, [], {}, [], paper) is None
+    assert bench._not_the_doc("both", every, [], {}, [], paper + ["path=circle,dt=5ms"]) is None
+    assert "--matrix extended" in bench._not_the_doc("extended", every, [], {}, [], ["path=circle,dt=5ms"])
+    assert "--controllers fsmc" in bench._not_the_doc("paper", ["fsmc"], [], {}, [], paper)
+    assert "--set fsmc.kf_nm=3" in bench._not_the_doc("paper", every, [], {"fsmc": {"kf_nm": "3"}}, [], paper)

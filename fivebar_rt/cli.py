@@ -375,6 +375,7 @@ def cmd_check_config(args) -> int:
     from .config import load_yaml
     from .control.build import inert_options, load_controllers
     from .daemon_config import check_path, load_daemon_config
+    from .fieldbus.profile import load_profile
     from .model import load_robot_config
     from .scenario import load_scenario
     from .trajectory import TrajectoryError
@@ -405,6 +406,7 @@ def cmd_check_config(args) -> int:
         ({"robot", "motors"}, "robot", checked(load_robot_config)),
         ({"ctc", "smc", "fsmc", "estimator"}, "controllers", controllers),
         ({"paths", "figures", "modifiers", "offsets_m"}, "scenario matrix", checked(_check_scenario_matrix)),
+        ({"eds", "pdo", "startup_sdo", "mode_of_operation"}, "drive profile", checked(load_profile)),
         ({"name", "path"}, "scenario", checked(load_scenario)),
         ({"sets", "rules"}, "fuzzy system", checked(_load_fuzzy)),
     )
@@ -423,8 +425,8 @@ def cmd_check_config(args) -> int:
             else:
                 raise ConfigError(file, "(top level)", "cannot tell the kind of config: expected the keys of a "
                                   "daemon (drive_profile, bus, axes), robot (robot, motors), controllers (ctc, smc, "
-                                  "fsmc), scenario (name, path), scenario matrix (paths, figures, modifiers) or "
-                                  "fuzzy (sets, rules) file")
+                                  "fsmc), scenario (name, path), scenario matrix (paths, figures, modifiers), "
+                                  "drive profile (eds, pdo) or fuzzy (sets, rules) file")
         except ConfigError as exc:
             bad += 1
             print(f"fivebar-rt: error: {exc}", file=sys.stderr)

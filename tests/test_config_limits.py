@@ -240,11 +240,13 @@ def test_check_config_checks_every_file_and_reports_each(tmp_path):
     (tmp_path / "noaxes.yaml").write_text("\n".join(line for line in good.read_text().splitlines()
                                                     if not line.startswith(("axes:", "  motor2:", "  motor5:"))))
     paper = CONFIG_DIR / "scenarios" / "paper.yaml"
+    profile = CONFIG_DIR.parent / "drivers" / "delta_asda" / "profile.yaml"   # before: read as a scenario
     r = cli("check-config", "fivebar.yaml", "bad.yaml", "robt.yaml", "zero.yaml", "noaxes.yaml", str(paper),
-            "robot.yaml", cwd=tmp_path)
+            "robot.yaml", str(profile), cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert r.stdout.splitlines() == ["fivebar.yaml: ok (daemon, with its robot, controllers and drive profile)",
-                                     f"{paper}: ok (scenario matrix)", "robot.yaml: ok (robot)"]
+                                     f"{paper}: ok (scenario matrix)", "robot.yaml: ok (robot)",
+                                     f"{profile}: ok (drive profile)"]
     assert r.stderr.splitlines() == [
         "fivebar-rt: error: bad.yaml: loop.rt_priority: expected a SCHED_FIFO priority in [1, 99] or null, got 1000",
         "fivebar-rt: error: robt.yaml: robot: 'robt2.yaml': cannot read file (No such file or directory)",

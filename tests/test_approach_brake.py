@@ -127,10 +127,11 @@ def test_the_mean_friction_sign_is_the_integral_of_tanh_over_the_period(start, e
 def test_the_held_friction_makes_the_10_ms_lemniscate_with_coulomb_friction_converge(law):
     """0.13 N·m Coulomb friction, 10 ms, 2.1×: the friction's sign taken at the speed the torque starts at misses
     each reversal by up to a period. FSMC 1.12 → 0.81 mm max over the second half, SMC 1.14 → 0.83 (without the
-    start wait, which moves both: this is the friction's own effect)."""
+    start wait and the planned model, which move both: this is the friction's own effect)."""
     scenario = load_scenario(LEMNISCATE_10MS_COULOMB)
+    later = {"start_wait": "false", "planned_model": "false"}
     runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"hold_friction": str(on).lower(),
-                                                                                     "start_wait": "false"}),
+                                                                                     **later}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_max_mm < 0.9 < 1.0 < runs[False].converged_max_mm, runs
     assert runs[True].converged_rms_mm < 0.93 * runs[False].converged_rms_mm, runs
@@ -170,9 +171,11 @@ def test_the_gradient_waits_at_a_runs_start(law):
 @pytest.mark.parametrize("law, case", [("fsmc", START_AT_REST_7MS), ("smc", START_AT_REST_9MS)])
 def test_a_start_at_rest_on_a_moving_reference_does_not_teach_the_estimate_its_transient(law, case):
     """Without the wait a limit cycle, the torque on the clip (FSMC at 7 ms 2.42 mm RMS, SMC at 9 ms 3.15 mm);
-    with it 0.048 and 0.049 mm."""
+    with it 0.048 and 0.049 mm. (Without the planned model, which came after it: with that, these two starts no
+    longer limit-cycle without the wait, 0.040 and 0.070 mm RMS, against 0.050 and 0.047 with it.)"""
     scenario = load_scenario(case)
-    runs = {w: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"start_wait": w}),
+    runs = {w: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {"start_wait": w,
+                                                                                    "planned_model": "false"}),
                                          scenario, law).data) for w in ("false", "true")}
     assert runs["true"].converged_max_mm < 0.5, runs
     assert runs["true"].converged_rms_mm < 0.1 * runs["false"].converged_rms_mm, runs

@@ -140,7 +140,8 @@ def test_with_both_options_a_heavy_tool_is_within_1_mm_in_half_the_time(law):
     """The heavy line: 1.77 s (FSMC) and 1.68 s (SMC) to stay within 1 mm without the options, 0.62 and 0.64 s
     with both; the error over the second half falls too (0.22 → 0.017 mm, FSMC; 0.13 → 0.018, SMC)."""
     scenario = load_scenario(HEAVY_LINE)
-    runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, SHIPPED if on else with_overrides(SHIPPED, law, BOTH_OFF),
+    later = {"planned_model": "false"}   # (an option after them, which shortens both: their own effect)
+    runs = {on: tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, later if on else {**BOTH_OFF, **later}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[False].time_to_1mm_s > 1.2 and runs[True].time_to_1mm_s < 0.5 * runs[False].time_to_1mm_s, runs
     assert runs[True].converged_rms_mm < 0.5 * runs[False].converged_rms_mm, runs

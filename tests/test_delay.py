@@ -279,11 +279,38 @@ def test_observer_hold_mean_cuts_the_10_ms_lemniscate_error(law):
     """The extended matrix's worst case for both sliding laws before the option (0.37 mm RMS over the
     second half): on, FSMC 0.371 → 0.327 mm, SMC 0.372 → 0.319, and the largest error falls with it."""
     scenario = load_scenario(LEMNISCATE_10MS_PLANT)
-    later = {"hold_friction": False, "start_wait": False}   # (options that came after it: its own effect)
+    later = {"hold_friction": False, "start_wait": False, "planned_model": False}   # (options after it: its own effect)
     runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"observer_hold_mean": on, **later}}),
                                           scenario, law).data) for on in (False, True)}
     assert runs[True].converged_rms_mm < 0.92 * runs[False].converged_rms_mm, runs
     assert runs[True].converged_max_mm < 0.97 * runs[False].converged_max_mm, runs
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_planned_model_cuts_the_10_ms_lemniscate_error(law):
+    """The extended matrix's worst case for both sliding laws before the option: M̂ and ĥ at the plan's pose
+    over the period the torque acts, not extrapolated from the samples. FSMC 0.302 → 0.221 mm RMS over the
+    second half, SMC 0.310 → 0.228; the largest error 0.92 → 0.55 mm."""
+    scenario = load_scenario(LEMNISCATE_10MS_PLANT)
+    runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"planned_model": on}}),
+                                          scenario, law).data) for on in (False, True)}
+    assert runs[True].converged_rms_mm < 0.8 * runs[False].converged_rms_mm, runs
+    assert runs[True].converged_max_mm < 0.7 * runs[False].converged_max_mm, runs
+
+
+def test_planned_model_is_the_estimates_model_at_the_plans_pose_and_leaves_its_pose():
+    """`model_at` is `model` at another link state, and the pose `learn` and `model_mass` read stays the sample's."""
+    robot = FiveBar(ROBOT.robot)
+    law = build_controller("fsmc", robot, SHIPPED, 0.01)
+    estimate = law.estimate
+    estimate.beta = [b * f for b, f in zip(estimate.beta, (1.1, 0.9, 1.3, 0.8, 2.0))]   # not the model's robot
+    th2, th5 = robot.inverse_kinematics(0.16, 0.37)
+    sample, plan = robot.link_state(th2, th5), robot.link_state(th2 + 0.03, th5 - 0.02)
+    at_sample = estimate.model(sample, 0.4, -0.3)
+    pose = estimate.pose
+    at_plan = estimate.model_at(plan, 0.5, -0.2)
+    assert estimate.pose == pose
+    assert at_plan == estimate.model(plan, 0.5, -0.2) != at_sample
 
 
 SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
@@ -292,7 +319,7 @@ SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-p
 
 @pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
                                             ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
-                                            ("fe9ccdf", "hold_friction and start_wait")])
+                                            ("fe9ccdf", "hold_friction and start_wait"), ("0ffd18f", "planned_model")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")

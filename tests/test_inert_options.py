@@ -31,7 +31,9 @@ CASES = [
     ("model_residual_hz", "10", "0", {"model_adaptation_per_s": "0"}),
     ("model_metric_window_s", "1", "0", {"model_adaptation_per_s": "0"}),
     ("approach_decel_radps2", "20", "0", {"approach_speed_radps": "0"}),
-    ("reference_preview", "true", "false", {"delay_compensation": "false", "hold_feedforward": "false"}),
+    ("reference_preview", "true", "false", {"delay_compensation": "false", "hold_feedforward": "false",
+                                            "planned_model": "false"}),
+    ("planned_model", "true", "false", {"hold_model": "false"}),
 ]
 
 

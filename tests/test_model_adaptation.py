@@ -100,7 +100,7 @@ def _run(law: str, scenario: str, **gains):
 
 
 # the options that came after the residual and the metric, off: their tests measure each alone
-LATER_OFF = {"approach_fit": False, "mass_scaled_switching": False}
+LATER_OFF = {"approach_fit": False, "mass_scaled_switching": False, "planned_model": False}
 
 HEAVY = "path=circle,start=fig4,dt=8ms,speed=1.5,payload=1.8kg,mass=1.3x,inertia=1.2x,coulomb=0.05Nm"
 

@@ -118,9 +118,9 @@ def test_simulate_summary_equals_the_run(sim):
     s = summarize(load_log([path]))
     assert s.cycles == len(run.data["t"]) and s.gaps == 0 and s.missing_cycles == 0
     err = task_error_m(run.data)
-    assert abs(s.task_rms_m - math.sqrt(np.mean(err ** 2))) <= 1e-9
     # x, y and the references are float32 in the file (format 2): 0.3 m to ±15 nm each, a thousandth
-    # of what one encoder count moves the tool (≈ 12 µm)
+    # of what one encoder count moves the tool (≈ 12 µm); an RMS moves by at most its largest difference
+    assert abs(s.task_rms_m - math.sqrt(np.mean(err ** 2))) <= 5e-8
     assert abs(s.task_max_m - err.max()) <= 5e-8
     assert abs(s.joint_rms_rad[0] - math.sqrt(np.mean((run.data["th2"] - run.data["th2_ref"]) ** 2))) <= 1e-9
     assert s.tau_peak_nm == (np.abs(run.data["tau2"]).max(), np.abs(run.data["tau5"]).max())

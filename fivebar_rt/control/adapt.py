@@ -123,6 +123,13 @@ class BaseParameterEstimate:
             h5 -= self.gamma5 * (gy * c5 - gx * s5)
         return m11, m12, m22, h2, h5
 
+    def model_at(self, ls, w2: float, w5: float) -> tuple[float, float, float, float, float]:
+        """`model` at another link state (the plan's), leaving the pose `learn` and `model_mass` read as it was."""
+        pose = self.pose
+        model = self.model(ls, w2, w5)
+        self.pose = pose
+        return model
+
     def learn(self, w2: float, w5: float, a2: float, a5: float, s2: float, s5: float) -> None:
         """One normalised gradient step: βⱼ ← βⱼ − rate·dt·slope·σⱼ²·Yⱼᵀs / (Y₀² + Σ σₖ²|Yₖ|²), clipped
         to the bounds. With slope·s the torque the model misses, the step removes the fraction rate·dt of

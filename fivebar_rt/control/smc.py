@@ -25,6 +25,7 @@ from math import exp, log1p, sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
+from ..model.kinematics import link_state
 from .adapt import ApproachFit, BaseParameterEstimate
 from .base import RATE_RANGE, RATE_TEXT, RATES, ControlOutput, JointReference, JointState
 from .fuzzy import paper_fuzzy
@@ -100,6 +101,9 @@ class SlidingGains:
     # delay_compensation's reference one period on and hold_feedforward's mean acceleration read from the
     # planned trajectory (the control step passes it: `reference_ahead`) instead of extrapolated from the sample
     reference_preview: bool = False
+    # true (with hold_model and reference_preview): M̂ and ĥ held are the model's at the plan's mean pose and speed over
+    # the period the torque acts (desired compensation) instead of extrapolated from the last two samples
+    planned_model: bool = False
     # true: the speed observer carries the reference's mean acceleration over the period just past (what the
     # torque held over it was computed for) instead of the sample's (control step; docs/model.md)
     observer_hold_mean: bool = False
@@ -119,9 +123,13 @@ class SlidingGains:
         if self.approach_decel_radps2 and not self.approach_speed_radps:
             found.append(f"{law}.approach_decel_radps2: has no effect without {law}.approach_speed_radps > 0 "
                          "(the approach surface it brakes)")
-        if self.reference_preview and not (self.delay_compensation or self.hold_feedforward):
-            found.append(f"{law}.reference_preview: has no effect without {law}.delay_compensation or "
-                         f"{law}.hold_feedforward (what reads the plan ahead)")
+        if self.reference_preview and not (self.delay_compensation or self.hold_feedforward
+                                           or (self.planned_model and self.hold_model)):
+            found.append(f"{law}.reference_preview: has no effect without {law}.delay_compensation, "
+                         f"{law}.hold_feedforward or {law}.planned_model (what reads the plan ahead)")
+        if self.planned_model and not (self.hold_model and self.reference_preview):
+            found.append(f"{law}.planned_model: has no effect without {law}.hold_model and {law}.reference_preview "
+                         "(the held model it replaces, the plan it reads)")
         return found
 
 
@@ -193,6 +201,8 @@ class _SlidingBase:
         self.hold_model = HoldModel() if gains.hold_model else None
         self.hold_friction = gains.hold_friction
         self.reference_preview = gains.reference_preview
+        self.planned_model = gains.planned_model and self.hold_model is not None and gains.reference_preview
+        self.model_at = estimate.model_at if estimate is not None else robot.mass_and_bias_at
         self.observer_hold_mean = gains.observer_hold_mean
         self.planned: tuple[JointReference, JointReference] | None = None
         self.error_band = self.speed / self.lam if self.speed else math.inf
@@ -422,8 +432,17 @@ class _SlidingBase:
             self.extra2, self.extra5 = p2, p5   # the modelled torques beyond M·q̈ + h, for the next prediction
         if self.hold_model is not None:   # where the estimate learns: near the path, no clipped torque acting
             eb = self.learn_band
-            m11, m12, m22, h2, h5 = self.hold_model.at(m11, m12, m22, h2, h5,
-                                                       not self.clipped and -eb < e2 < eb and -eb < e5 < eb)
+            valid = not self.clipped and -eb < e2 < eb and -eb < e5 < eb
+            m11, m12, m22, h2, h5 = self.hold_model.at(m11, m12, m22, h2, h5, valid)
+            if valid and planned is not None and self.planned_model:
+                # The plan's pose and speed at the period's middle (the mean of k + 1 and k + 2: off by its
+                # acceleration·dt²/8, 0.1 mrad at 10 ms) for the extrapolated samples': 10 ms lemniscate at 2.1×
+                # 0.30 → 0.22 mm (docs/model.md)
+                one, two = planned
+                links = state.links
+                mid = link_state(self.robot.geometry, 0.5 * (one.th2 + two.th2), 0.5 * (one.th5 + two.th5),
+                                 self.robot.assembly, (links.px, links.py))
+                m11, m12, m22, h2, h5 = self.model_at(mid, 0.5 * (one.w2 + two.w2), 0.5 * (one.w5 + two.w5))
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5

@@ -128,13 +128,17 @@ def screen(case: Case | str) -> Screened:
 
 def check_cases(texts, source: str = "--case") -> list[str]:
     """Canonical names of user-given cases: in the ranges (else ConfigError), and runnable (else ConfigError
-    naming the reason: the workspace, or more torque than the motors carry)."""
-    names = []
-    for text in texts:
+    naming the reason: the workspace, or more torque than the motors carry), each once (a repeat would count
+    twice in the medians and the worst-case ratios)."""
+    names: list[str] = []
+    for i, text in enumerate(texts):
         case = parse_case(text, source) if isinstance(text, str) else text
         result = screen(case)
         if result.reason:
             raise ConfigError(source, case_name(case), f"left out of the matrix: {result.reason}")
+        if result.name in names:
+            raise ConfigError(source, result.name, f"given twice (cases {names.index(result.name) + 1} and {i + 1}): "
+                                                   "expected each case once")
         names.append(result.name)
     return names
 

@@ -151,6 +151,20 @@ def test_the_benchmark_refuses_a_case_outside_the_ranges_in_one_line():
         "paper_benchmark: error: --case: dt: expected a control period in [1, 10] ms, got 12"]
 
 
+def test_a_case_given_twice_is_refused_in_one_line_whatever_its_spelling(tmp_path):
+    """A repeat would run twice and count twice in the medians and the worst-case ratios."""
+    with pytest.raises(ConfigError, match=r"^--case: path=circle,dt=7ms: given twice \(cases 1 and 3\): "
+                                          r"expected each case once$"):
+        matrix.check_cases(["path=circle,dt=7ms", "path=line,speed=2", "dt=7ms,path=circle"])
+    cases = tmp_path / "cases.yaml"
+    cases.write_text("- path=line,speed=2\n- {path: line, speed: 2.0}\n")
+    proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", "--cases", str(cases), "--controllers",
+                           "fsmc", "--no-write"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "paper_benchmark: error: --cases: path=line,speed=2x: given twice (cases 1 and 2): expected each case once"]
+
+
 def test_the_benchmark_refuses_a_gain_outside_its_range_in_one_line_before_running():
     proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", "--case", "dt=5ms", "--controllers", "fsmc",
                            "--set", "fsmc.sdot_range_radps2=1e12", "--no-write"],

@@ -11,7 +11,8 @@ count) or a Dask cluster (--scheduler). Writes docs/paper-benchmark.md (--matrix
 docs/extended-benchmark.md (--matrix both), with plots in docs/img/, only from the run those docs describe:
 the whole matrix, ctc, smc and fsmc, the shipped gains (no --filter, --case, --set or fewer --controllers, not
 --matrix extended alone; another run says in one line that it writes nothing). --save keeps a run with how it was made (matrix,
-controllers, filter or cases, overrides); --load judges it again, taking those from the file.
+controllers, filter or cases, overrides); --load judges it again, taking those from the file (and refuses
+--save, --workers and --scheduler: nothing runs).
 """
 from __future__ import annotations
 
@@ -163,7 +164,8 @@ def main(argv=None):
                              "checked before the run")
     parser.add_argument("--load", metavar="FILE.pickle",
                         help="judge the results --save kept, no run: matrix, controllers, filter or cases and --set "
-                             "come from the file (given too, they must agree with it)")
+                             "come from the file (given too, they must agree with it; not with --workers or "
+                             "--scheduler)")
     args = parser.parse_args(argv)
     try:
         return run(args)
@@ -306,6 +308,9 @@ def run(args) -> int:
     if args.load is not None:
         if args.save is not None:
             raise ConfigError("--save", args.save, "not with --load: nothing runs, the loaded file is the record")
+        for flag, value in (("--workers", args.workers), ("--jobs", args.jobs), ("--scheduler", args.scheduler)):
+            if value is not None:
+                raise ConfigError(flag, str(value), "not with --load: nothing runs, the loaded results are judged")
         data = _load(args.load)
         controllers, parts, overrides, given, which, labels, recorded = _from_file(args, data)
         done, names = data["done"], data["names"]

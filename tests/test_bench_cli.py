@@ -155,6 +155,8 @@ def test_load_judges_the_saved_run_as_it_was_made_and_writes_no_doc(saved):
     (["--set", "fsmc.kf_nm=0.6"], ["was made with --set fsmc.kf_nm=0.5, not fsmc.kf_nm=0.6"]),
     (["--case", "path=line,dt=5ms"], ["was made with --case path=circle,dt=5ms"]),
     (["--save", "again.pickle"], ["--save", "not with --load"]),
+    (["--workers", "2"], ["--workers: 2: not with --load: nothing runs"]),
+    (["--scheduler", "tcp://127.0.0.1:8786"], ["--scheduler: tcp://127.0.0.1:8786: not with --load"]),
 ])
 def test_load_refuses_arguments_that_contradict_the_file(saved, args, words):
     path, _ = saved

@@ -290,7 +290,7 @@ def test_observer_hold_mean_cuts_the_10_ms_lemniscate_error(law):
 def test_planned_model_cuts_the_10_ms_lemniscate_error(law):
     """The extended matrix's worst case for both sliding laws before the option: M̂ and ĥ at the plan's pose
     over the period the torque acts, not extrapolated from the samples. FSMC 0.302 → 0.221 mm RMS over the
-    second half, SMC 0.310 → 0.228; the largest error 0.92 → 0.55 mm."""
+    second half, SMC 0.310 → 0.223; the largest error 0.92 → 0.55–0.57 mm."""
     scenario = load_scenario(LEMNISCATE_10MS_PLANT)
     runs = {on: tracking_metrics(simulate(ROBOT, predictor(SHIPPED, True, **{law: {"planned_model": on}}),
                                           scenario, law).data) for on in (False, True)}

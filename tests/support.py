@@ -100,6 +100,8 @@ import numpy as np
 from fivebar_rt.control.build import load_controllers
 from fivebar_rt.model import load_robot_config
 from fivebar_rt.scenario import named_scenario, with_changes
+if any(name.startswith("path=") for name, _, _ in CASES):   # an extended case, which load_scenario reads
+    from fivebar_rt.scenario import load_scenario as named_scenario
 from fivebar_rt.simulate import simulate
 base = load_controllers(sys.argv[1] + "/controllers.yaml")
 robot = load_robot_config(sys.argv[1] + "/robot.yaml")

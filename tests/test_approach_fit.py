@@ -99,6 +99,26 @@ def test_the_fit_of_an_approach_finds_the_plants_tool_and_inertias():
     assert fit.rows == 0 and fit.k == 0   # a new fit starts
 
 
+def test_a_fit_taken_on_the_way_goes_on_to_the_fit_of_the_whole_approach():
+    """`take` moves the estimate and keeps the rows; `apply` at the approach's end then gives what one fit of
+    all its rows around the estimate the approach began with gives: taking on the way loses nothing."""
+    d = _approach_log(HEAVY_LINE)
+    dt = load_scenario(HEAVY_LINE).dt_s
+    once, twice = (BaseParameterEstimate(ROBOT, 15.0, 0.3, 2.5, dt, 1.6, 1.0) for _ in range(2))
+    whole, on_the_way = ApproachFit(once, dt), ApproachFit(twice, dt)
+    _feed(whole, ROBOT, d, int(0.6 / dt))
+    _feed(on_the_way, ROBOT, d, int(0.3 / dt))
+    rows = on_the_way.rows
+    assert on_the_way.take() is not None and on_the_way.rows == rows
+    taken = list(twice.beta)
+    assert abs(taken[4] - once.nominal[4]) > 0.5   # it moved: the tool's 1.7 kg
+    for k in range(int(0.3 / dt), int(0.6 / dt)):   # the rest of the approach
+        th2, th5 = d["th2"][k], d["th5"][k]
+        on_the_way.observe(th2, th5, ROBOT.link_state(th2, th5), d["tau2"][k - 2], d["tau5"][k - 2])
+    assert on_the_way.apply() == pytest.approx(whole.apply(), rel=1e-9)
+    assert twice.beta == pytest.approx(once.beta, rel=1e-9) and twice.beta != taken
+
+
 def test_too_few_rows_leave_the_estimate_as_it_was():
     d = _approach_log(HEAVY_LINE)
     dt = load_scenario(HEAVY_LINE).dt_s
@@ -173,6 +193,35 @@ def test_the_switching_term_grows_by_how_much_heavier_the_estimate_is_in_every_d
     assert abs(out_off.switch2) + abs(out_off.switch5) > 0.05
     assert (out_on.switch2, out_on.switch5) == pytest.approx((factor * out_off.switch2, factor * out_off.switch5),
                                                              rel=1e-9)
+
+
+# a start at rest on a 2.8× circle with a 2 kg tool, heavier links, 8 ms: the robot falls 10–30 mm behind within
+# 0.1 s and stays there, torque unclipped, outside the learning band, so the fit taken at the path never came
+STALLED = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
+           "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
+
+
+@pytest.mark.parametrize("law", ["smc", "fsmc"])
+def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
+    """Without approach_refit_s FSMC never reaches the path (≈ 19 mm RMS) and SMC takes ≈ 1.5 s; with it both are
+    within 1 mm in ≤ 1.1 s (FSMC ≈ 0.53 s, SMC ≈ 1.03 s). The first take comes off the path, after the error has not
+    fallen for approach_refit_s, with the mass at P within 10 % of the plant's (≈ 1 % FSMC, 4 % SMC)."""
+    scenario = load_scenario(STALLED)
+    wait = SHIPPED.fsmc.approach_refit_s if law == "fsmc" else SHIPPED.smc.approach_refit_s
+    assert wait > 0
+    betas = []
+
+    def on_cycle(k, step):
+        betas.append(step.controller.estimate.beta[4])
+    runs = {on: simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {} if on else {"approach_refit_s": "0"}),
+                         scenario, law, on_cycle=on_cycle if on else None) for on in (False, True)}
+    off, on = (tracking_metrics(runs[k].data) for k in (False, True))
+    assert on.time_to_1mm_s < 1.1 and on.converged_rms_mm < 0.1, on
+    assert off.time_to_1mm_s > 1.4 and on.time_to_1mm_s < 0.75 * off.time_to_1mm_s, (off, on)
+    first = next(k for k in range(1, len(betas)) if betas[k] != betas[k - 1])
+    assert wait < first * scenario.dt_s < on.time_to_1mm_s   # (FSMC ≈ 0.30 s, SMC ≈ 0.77 s)
+    truth = _plant_beta(STALLED)[4]
+    assert abs(betas[first] - truth) < 0.1 * truth, (betas[first], truth)
 
 
 @pytest.mark.parametrize("key", ["approach_fit", "mass_scaled_switching"])

@@ -315,18 +315,24 @@ def test_planned_model_is_the_estimates_model_at_the_plans_pose_and_leaves_its_p
 
 SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
+# an approach that stalls (tests/test_approach_fit.py): what approach_refit_s acts on, which the cases above never do
+STALLED = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
+           "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
+CASES_OF = {"approach_refit_s": [(STALLED, "fsmc", {}), (STALLED, "smc", {})]}
 
 
 @pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
                                             ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
-                                            ("fe9ccdf", "hold_friction and start_wait"), ("0ffd18f", "planned_model")])
+                                            ("fe9ccdf", "hold_friction and start_wait"), ("0ffd18f", "planned_model"),
+                                            ("6d14f95", "approach_refit_s")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")
-    old = torque_digests(tree, tree / "config", SHIPPED_CASES, tmp_path)
-    new = torque_digests(REPO, tree / "config", SHIPPED_CASES, tmp_path)
-    assert len(old) == len(SHIPPED_CASES) and old == new
-    on = torque_digests(REPO, CONFIG_DIR, SHIPPED_CASES, tmp_path)   # ... and the shipped gains change them
+    cases = CASES_OF.get(option, SHIPPED_CASES)
+    old = torque_digests(tree, tree / "config", cases, tmp_path)
+    new = torque_digests(REPO, tree / "config", cases, tmp_path)
+    assert len(old) == len(cases) and old == new
+    on = torque_digests(REPO, CONFIG_DIR, cases, tmp_path)   # ... and the shipped gains change them
     assert all(a != b for a, b in zip(on, new))
 
 

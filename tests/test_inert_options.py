@@ -13,7 +13,7 @@ import pytest
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import inert_options, load_controllers, with_overrides
 from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import named_scenario
+from fivebar_rt.scenario import load_scenario, named_scenario
 from fivebar_rt.simulate import simulate
 
 ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
@@ -22,11 +22,16 @@ CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")
 # a start on the path at rest (what the start wait is for)
 APPROACH = named_scenario("fig6-line-dt5-mismatch-payload")
 ON_PATH = named_scenario("fig4-circle-mismatch-payload")
+# a start at rest that a 2 kg tool holds off its path (what the refit is for)
+STALLED = load_scenario("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
+                        "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
+SCENARIO = {"start_wait": ON_PATH, "approach_refit_s": STALLED}
 
 # (option, its "on" and "off" values, the dependency's "off" overrides)
 CASES = [
     ("approach_fit", "true", "false", {"model_adaptation_per_s": "0"}),
     ("start_wait", "true", "false", {"approach_fit": "false"}),
+    ("approach_refit_s", "0.2", "0", {"approach_fit": "false"}),
     ("mass_scaled_switching", "true", "false", {"model_adaptation_per_s": "0"}),
     ("model_residual_hz", "10", "0", {"model_adaptation_per_s": "0"}),
     ("model_metric_window_s", "1", "0", {"model_adaptation_per_s": "0"}),
@@ -38,7 +43,7 @@ CASES = [
 
 
 def _torques(law: str, overrides: dict[str, str], option: str) -> np.ndarray:
-    scenario = ON_PATH if option == "start_wait" else APPROACH
+    scenario = SCENARIO.get(option, APPROACH)
     run = simulate(ROBOT_CONFIG, with_overrides(CONTROLLERS, law, overrides), scenario, law)
     return np.stack([run.data["tau2"], run.data["tau5"]])
 
@@ -86,9 +91,10 @@ def test_check_config_and_run_name_an_inert_option_and_accept_the_file(tmp_path)
                              timeout=120)
     assert checked.returncode == 0, checked.stderr
     notes = [line for line in checked.stdout.splitlines() if ": note: " in line]
-    assert notes == [f"{f}: note: {law}.start_wait: has no effect without {law}.approach_fit"
-                     for f in (controllers, daemon) for law in ("smc", "fsmc")]
+    assert notes == [f"{f}: note: {law}.{key}: has no effect without {law}.approach_fit"
+                     for f in (controllers, daemon) for law in ("smc", "fsmc") for key in ("start_wait", "approach_refit_s")]
     ran = subprocess.run([*cli, "run", "--sim", "--config", str(daemon), "--duration", "0.2",
                           "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300)
     assert ran.returncode == 0, ran.stderr
-    assert ran.stderr.splitlines()[0] == "fivebar-rt: note: fsmc.start_wait: has no effect without fsmc.approach_fit"
+    assert ran.stderr.splitlines()[:2] == [f"fivebar-rt: note: fsmc.{key}: has no effect without fsmc.approach_fit"
+                                           for key in ("start_wait", "approach_refit_s")]

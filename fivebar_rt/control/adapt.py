@@ -312,6 +312,8 @@ class ApproachFit:
         slot = k % n
         self.angles[slot], self.integrals[slot], self.poses[slot] = (th2, th5), (i2[0], i2[1]), ls
         self.k = k + 1
+        if k == 0:   # the prior is the estimate the approach began with, whatever is taken of the fit on the way
+            self.prior_mean = np.array(list(self.estimate.beta) + [0.0] * 4)
         if k >= 2 * self.h and (k - 2 * self.h) % self.every == 0:
             self._row(slot, (k - self.h) % n, (k - 2 * self.h) % n)
 
@@ -338,15 +340,18 @@ class ApproachFit:
         self.rows += 1
 
     def apply(self) -> tuple[float, float] | None:
-        """Move the estimate's β to the fit (within its bounds) and start a new fit; the motors' Coulomb
+        """`take`, and start a new fit."""
+        found = self.take()
+        self.reset()
+        return found
+
+    def take(self) -> tuple[float, float] | None:
+        """Move the estimate's β to the fit so far (within its bounds), which goes on; the motors' Coulomb
         friction it found, or None when there were too few rows to fit (the estimate is then unchanged)."""
         if self.rows < FIT_MIN_ROWS:
-            self.reset()
             return None
         est = self.estimate
-        prior_mean = np.array(list(est.beta) + [0.0] * 4)
         w = self.inv_noise2
-        x = np.linalg.solve(self.prior + w * self.info, self.prior @ prior_mean + w * self.rhs)
+        x = np.linalg.solve(self.prior + w * self.info, self.prior @ self.prior_mean + w * self.rhs)
         est.beta = np.clip(x[:5], est.low, est.high).tolist()
-        self.reset()
         return max(float(x[7]), 0.0), max(float(x[8]), 0.0)

@@ -39,6 +39,8 @@ SDOT_KNEE_S = 0.005
 # the approach's transient is still in the residual's filters and off the reference the regressor is taken at, and
 # learning on it took a fitted 0.56 kg mass at P (0.59 true) to 2.5 kg within 0.2 s (docs/model.md)
 FIT_HOLDOFF_S = 0.1
+# (approach_refit_s) the approach has stalled while its joint error does not fall below this fraction of its lowest
+STALL_FRACTION = 0.9
 CLIP_TOL_NM = 1e-4   # a torque the limit cut by more than this (the drives' unit is 1.27e-3 N·m) was clipped
 
 
@@ -80,6 +82,10 @@ class SlidingGains:
     # true: away from the path the estimate is fitted by least squares to the torque sent and the motion it
     # gave (control/adapt.py ApproachFit), and takes the fit as the law comes within model_learn_error_rad
     approach_fit: bool = False
+    # > 0 (with approach_fit): away from the path, once the joint error has not fallen by a tenth for this long with no
+    # clipped torque acting, the estimate takes the fit so far (which goes on). A tool the model lacks can hold the
+    # robot off its path, where the fit would otherwise never be taken (0 = at an approach's end only)
+    approach_refit_s: float = checked(0.0, Range(0.0, 10.0, "s"), "a time in seconds (0 = off)")
     # true (with approach_fit): a run's start counts as an approach's end, and the gradient waits as after one (its
     # filters start from 0; a start at rest on a moving reference is on the path with s far off the surface)
     start_wait: bool = False
@@ -116,10 +122,11 @@ class SlidingGains:
         found = []
         if not self.model_adaptation_per_s:
             found += [f"{law}.{key}: has no effect without {law}.model_adaptation_per_s > 0 (the estimate it acts on)"
-                      for key in ("approach_fit", "start_wait", "mass_scaled_switching", "model_residual_hz",
-                                  "model_metric_window_s") if getattr(self, key)]
-        elif self.start_wait and not self.approach_fit:
-            found.append(f"{law}.start_wait: has no effect without {law}.approach_fit")
+                      for key in ("approach_fit", "start_wait", "approach_refit_s", "mass_scaled_switching",
+                                  "model_residual_hz", "model_metric_window_s") if getattr(self, key)]
+        elif not self.approach_fit:
+            found += [f"{law}.{key}: has no effect without {law}.approach_fit"
+                      for key in ("start_wait", "approach_refit_s") if getattr(self, key)]
         if self.approach_decel_radps2 and not self.approach_speed_radps:
             found.append(f"{law}.approach_decel_radps2: has no effect without {law}.approach_speed_radps > 0 "
                          "(the approach surface it brakes)")
@@ -196,6 +203,7 @@ class _SlidingBase:
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
         self.fit = ApproachFit(estimate, dt) if gains.approach_fit and estimate is not None else None
         self.start_wait = gains.start_wait and self.fit is not None
+        self.stall_cycles = int(round(gains.approach_refit_s / dt)) if self.fit is not None else 0
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None
@@ -223,6 +231,7 @@ class _SlidingBase:
         self.commanded2 = self.commanded5 = 0.0
         self.acting2 = self.acting5 = 0.0   # the torques that acted over the period up to this sample
         self.near_path = False   # (approach_fit) the last sample's joint errors were within the learning band
+        self.lowest_error, self.lowest_at = math.inf, 0   # (approach_refit_s) the approach's, and the fit's k then
         self.holdoff = self.fit_holdoff if self.start_wait else 0
         self.applied = [0.0, 0.0, 0.0, 0.0]   # torques of the last two cycles: (T2, T5)[k-1], (T2, T5)[k-2]
         self.clipped = 0   # cycles until no clipped torque is acting any more
@@ -258,6 +267,23 @@ class _SlidingBase:
         """The planned reference one and two periods after this cycle's sample (with `reference_preview`;
         a cycle without it, e.g. `update` called on its own, extrapolates as with the option off)."""
         self.planned = (next_ref, after_ref)
+
+    def _refit_if_stalled(self, fit: ApproachFit, e2: float, e5: float) -> None:
+        """Take the approach fit so far if the joint error has not fallen for `approach_refit_s` (a clipped torque
+        restarts the wait: the limit, not the model, then holds the robot off)."""
+        error = max(abs(e2), abs(e5))
+        if fit.k == 1 or error < STALL_FRACTION * self.lowest_error:
+            self.lowest_error, self.lowest_at = error, fit.k
+        elif self.clipped:
+            self.lowest_at = fit.k
+        elif fit.k - self.lowest_at >= self.stall_cycles:
+            self.lowest_at = fit.k
+            coulomb = fit.take()
+            if coulomb is not None:
+                if self.gamma_f:
+                    self.coulomb2, self.coulomb5 = coulomb
+                if self.hold_model is not None:   # its last sample is the old model's
+                    self.hold_model.reset()
 
     def _surface(self, state: JointState, ref: JointReference, out: ControlOutput):
         """s, ṡ and T̂ (with the estimates' torques) into `out`; one function, as the step's budget
@@ -302,6 +328,8 @@ class _SlidingBase:
             self.near_path = near = -eb < e2 < eb and -eb < e5 < eb
             if not near:
                 fit.observe(state.th2, state.th5, state.links, self.acting2, self.acting5)
+                if self.stall_cycles:
+                    self._refit_if_stalled(fit, e2, e5)
             elif fit.k:
                 # an approach ended: its transient is in the residual's filters whether or not it gave enough
                 # rows to fit (a short one at 10 ms gave 16, and the gradient took the mass at P to its bound)

@@ -11,17 +11,17 @@ count) or a Dask cluster (--scheduler). Writes docs/paper-benchmark.md (--matrix
 docs/extended-benchmark.md (--matrix both), with plots in docs/img/, only from the run those docs describe:
 the whole matrix, ctc, smc and fsmc, the shipped gains (no --filter, --case, --set or fewer --controllers, not
 --matrix extended alone; another run says in one line that it writes nothing). --save keeps a run with how it was made (matrix,
-controllers, filter or cases, overrides); --load judges it again, taking those from the file (and refuses
---save, --workers and --scheduler: nothing runs).
+controllers, filter or cases, overrides) as JSON; --load judges it again, taking those from the file (and refuses
+--save, --workers and --scheduler: nothing runs; and a pickle, which older versions wrote: loading one can run code).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import datetime
+import json
 import math
 import os
-import pickle
 import platform
 import sys
 import tempfile
@@ -36,14 +36,15 @@ from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.build import CONTROLLER_NAMES, load_controllers, parse_override
 from fivebar_rt.extended import load_cases
 from fivebar_rt.model import load_robot_config
-from fivebar_rt.replay import plot_run
+from fivebar_rt.replay import TrackingMetrics, plot_run
 from fivebar_rt.scenario import load_scenario, named_scenario, scenario_names
 from fivebar_rt.simulate import simulate
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 PLOTS = ("fig5-circle-mismatch", "fig6-lemniscate-2x-dt5-mismatch-payload", "fig4-line-2x-mismatch")
 DEFAULT_MATRIX, DEFAULT_CONTROLLERS = "paper", "ctc,smc,fsmc"
-SAVE_FORMAT = "fivebar_rt paper_benchmark results, format 2"   # a --save file: a dict with this "format"
+# a --save file: a JSON object with this "format" (JSON, not a pickle: loading a pickle can run any code in it)
+SAVE_FORMAT = "fivebar_rt paper_benchmark results, format 3"
 SAVE_KEYS = ("made", "labels", "done", "names", "left_out", "wall", "where", "load")
 
 
@@ -159,10 +160,10 @@ def main(argv=None):
     sweep.add_arguments(parser)
     parser.add_argument("--jobs", type=int, help="the same as --workers (kept for old scripts)")
     parser.add_argument("--no-write", action="store_true", help="print only; don't write docs/")
-    parser.add_argument("--save", metavar="FILE.pickle",
+    parser.add_argument("--save", metavar="FILE.json",
                         help="keep the run's results and how it was made here (for --load); its directory is "
                              "checked before the run")
-    parser.add_argument("--load", metavar="FILE.pickle",
+    parser.add_argument("--load", metavar="FILE.json",
                         help="judge the results --save kept, no run: matrix, controllers, filter or cases and --set "
                              "come from the file (given too, they must agree with it; not with --workers or "
                              "--scheduler)")
@@ -186,7 +187,7 @@ def _check_save(path: str) -> None:
     """Refuse a --save the run could not write, before the run: a directory, a missing or unwritable folder."""
     target = Path(path)
     if not path or target.is_dir():
-        raise ConfigError("--save", repr(path), "expected a file name (FILE.pickle), not a directory")
+        raise ConfigError("--save", repr(path), "expected a file name (FILE.json), not a directory")
     folder = target.parent
     if not folder.is_dir():
         raise ConfigError("--save", path, f"its directory {folder} " +
@@ -206,8 +207,8 @@ def _save(path: str, record: dict) -> None:
     target = Path(path)
     fd, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".part")
     try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(record, f, protocol=pickle.HIGHEST_PROTOCOL)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(_as_json(record), f)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(temporary, 0o666 & ~umask)     # as open() would have made it (mkstemp's is 0600)
@@ -220,36 +221,78 @@ def _save(path: str, record: dict) -> None:
         raise
 
 
+def _as_json(record: dict) -> dict:
+    """A --save record in JSON's types (inf and nan as JSON's Infinity and NaN, which json reads back)."""
+    return {**record, "labels": {label: list(law) for label, law in record["labels"].items()},
+            "done": [dataclasses.asdict(r) for r in record["done"]],
+            "left_out": [dataclasses.asdict(s) for s in record["left_out"]]}
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _from_json(data: dict):
+    """The record of a --save file's object, its parts checked and made again; None if any has the wrong type."""
+    fields = {f.name for f in dataclasses.fields(TrackingMetrics)}
+
+    def result(r):
+        if not (isinstance(r, dict) and set(r) == {f.name for f in dataclasses.fields(matrix.CaseResult)}
+                and isinstance(r["scenario"], str) and isinstance(r["label"], str) and isinstance(r["error"], str)
+                and (r["clipped_after_pct"] is None or _number(r["clipped_after_pct"])) and _number(r["realtime"])):
+            return None
+        m = r["metrics"]
+        if m is not None and not (isinstance(m, dict) and set(m) == fields and all(_number(v) for v in m.values())):
+            return None
+        return matrix.CaseResult(**{**r, "metrics": None if m is None else TrackingMetrics(**m)})
+
+    def screened(s):
+        ok = (isinstance(s, dict) and set(s) == {"name", "reason", "peak_nm"} and isinstance(s["name"], str)
+              and isinstance(s["reason"], str) and _number(s["peak_nm"]))
+        return matrix.Screened(**s) if ok else None
+    labels, done, left_out = data["labels"], data["done"], data["left_out"]
+    if not (isinstance(labels, dict) and all(isinstance(v, list) and len(v) == 2 and isinstance(v[0], str)
+                                             and isinstance(v[1], dict) for v in labels.values())
+            and isinstance(done, list) and isinstance(left_out, list)):
+        return None
+    done, left_out = [result(r) for r in done], [screened(s) for s in left_out]
+    if None in done or None in left_out:
+        return None
+    return {**data, "labels": {label: tuple(law) for label, law in labels.items()}, "done": done, "left_out": left_out}
+
+
 def _load(path: str) -> dict:
     """A --save file, checked whole: anything else is one ConfigError naming --load and the file."""
+    expected = "expected a FILE.json written by --save"
     if not path:
-        raise ConfigError("--load", "''", "expected a FILE.pickle written by --save")
+        raise ConfigError("--load", "''", expected)
     try:
         with open(path, "rb") as f:
-            data = pickle.load(f)
+            raw = f.read()
     except IsADirectoryError:
-        raise ConfigError("--load", path, "is a directory: expected a FILE.pickle written by --save") from None
+        raise ConfigError("--load", path, f"is a directory: {expected}") from None
     except FileNotFoundError:
         raise ConfigError("--load", path, "no such file") from None
     except OSError as exc:
         raise ConfigError("--load", path, f"cannot read it ({exc.strerror or exc})") from None
-    except Exception as exc:    # truncated, corrupt, not a pickle, or a pickle of classes that are gone
+    if raw[:1] == b"\x80":     # every pickle protocol from 2 on starts so
+        raise ConfigError("--load", path, "is a pickle (an older --save): not read, as loading a pickle can run any "
+                                          "code in it; run again with --save to get a FILE.json")
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:   # truncated, corrupt, not JSON
         raise ConfigError("--load", path, f"not a results file written by --save (unreadable: "
                                           f"{type(exc).__name__}: {str(exc)[:80]})") from None
-    if isinstance(data, tuple) and len(data) == 6:      # before the format had a record: results only
-        data = dict(zip(("done", "names", "left_out", "wall", "where", "load"), data), made=None, labels=None)
-    elif not (isinstance(data, dict) and data.get("format") == SAVE_FORMAT and all(k in data for k in SAVE_KEYS)):
-        raise ConfigError("--load", path, f"not a results file written by --save (a pickled {type(data).__name__} "
+    if not (isinstance(data, dict) and data.get("format") == SAVE_FORMAT and all(k in data for k in SAVE_KEYS)):
+        raise ConfigError("--load", path, f"not a results file written by --save (a JSON {type(data).__name__} "
                                           "of another shape)")
-    ok = (isinstance(data["done"], list) and all(isinstance(r, matrix.CaseResult) for r in data["done"])
-          and isinstance(data["names"], list) and all(isinstance(n, str) for n in data["names"])
-          and isinstance(data["left_out"], list) and isinstance(data["wall"], (int, float))
-          and isinstance(data["where"], str) and isinstance(data["load"], (int, float))
-          and (data["labels"] is None or isinstance(data["labels"], dict))
-          and (data["made"] is None or isinstance(data["made"], dict)))
-    made = data["made"]
-    if made is not None:
-        ok = ok and data["labels"] is not None and set(made) >= {"matrix", "controllers", "filter", "cases", "overrides"} \
+    data = _from_json(data)
+    ok = (data is not None and isinstance(data["names"], list) and all(isinstance(n, str) for n in data["names"])
+          and isinstance(data["wall"], (int, float)) and isinstance(data["where"], str)
+          and isinstance(data["load"], (int, float)) and isinstance(data["made"], dict))
+    if ok:
+        made = data["made"]
+        ok = set(made) >= {"matrix", "controllers", "filter", "cases", "overrides"} \
             and made["matrix"] in ("paper", "extended", "both") \
             and isinstance(made["controllers"], list) and set(made["controllers"]) <= set(CONTROLLER_NAMES) \
             and isinstance(made["filter"], list) and all(isinstance(p, str) for p in made["filter"]) \
@@ -271,15 +314,6 @@ def _from_file(args, data: dict):
     """(controllers, parts, overrides, given, matrix, labels) of a loaded run: from its record, any of them
     also given on the command line checked against it."""
     path, made = args.load, data["made"]
-    if made is None:    # an old file: what the command line says, checked against its results below
-        controllers = _controllers(args.controllers if args.controllers is not None else DEFAULT_CONTROLLERS)
-        parts = [p for p in (args.filter or "").split(",") if p]
-        overrides = _overrides(args.set, controllers)
-        given = list(args.case) + (load_cases(args.cases) if args.cases else [])
-        which = args.matrix or DEFAULT_MATRIX
-        labels = matrix.labels_for(controllers, overrides, paper_fsmc=(which != "paper" or bool(given))
-                                   and "fsmc" in controllers)
-        return controllers, parts, overrides, given, which, labels, False
 
     def differs(flag, given_here, recorded):
         raise ConfigError("--load", path, f"was made with {flag} {recorded}, not {given_here} as given here "
@@ -300,7 +334,7 @@ def _from_file(args, data: dict):
         if names != made["cases"]:
             differs(source, ", ".join(names), ", ".join(made["cases"] or ["none (a matrix)"]))
     given = made["cases"] or []
-    return made["controllers"], made["filter"], made["overrides"], given, made["matrix"], data["labels"], True
+    return made["controllers"], made["filter"], made["overrides"], given, made["matrix"], data["labels"]
 
 
 def run(args) -> int:
@@ -312,17 +346,14 @@ def run(args) -> int:
             if value is not None:
                 raise ConfigError(flag, str(value), "not with --load: nothing runs, the loaded results are judged")
         data = _load(args.load)
-        controllers, parts, overrides, given, which, labels, recorded = _from_file(args, data)
+        controllers, parts, overrides, given, which, labels = _from_file(args, data)
         done, names = data["done"], data["names"]
         expected = {(n, label) for n in names for label in labels}
         if len(done) != len(expected) or {(r.scenario, r.label) for r in done} != expected:
             raise ConfigError("--load", args.load, f"its {len(done)} results are not its {len(names)} scenarios × "
-                                                   f"{', '.join(labels)}" + ("" if recorded else
-                                                   " (a file without a record: give the --controllers, --matrix "
-                                                   "and --filter or --case it was run with)"))
-        why_not = None if recorded else "the file does not record how it was made"
+                                                   f"{', '.join(labels)}")
         return judge(args, labels, done, names, data["left_out"], data["wall"], data["where"], data["load"], parts,
-                     given, which, controllers, overrides, why_not)
+                     given, which, controllers, overrides)
     if (args.case or args.cases) and (args.filter is not None or args.matrix is not None):
         raise ConfigError("--case" if args.case else "--cases", "", f"runs the cases it names: "
                           f"{'--filter' if args.filter is not None else '--matrix'} goes with a matrix, not with it")
@@ -357,7 +388,7 @@ def run(args) -> int:
                   "done": done, "names": names, "left_out": left_out, "wall": wall, "where": where, "load": load}
         try:
             _save(args.save, record)
-        except (OSError, pickle.PicklingError) as exc:
+        except (OSError, TypeError, ValueError) as exc:
             unsaved = ConfigError("--save", args.save, f"could not write it ({getattr(exc, 'strerror', None) or exc}): "
                                                        "the results printed above are not kept")
     code = judge(args, labels, done, names, left_out, wall, where, load, parts, given, which, controllers, overrides)
@@ -387,14 +418,13 @@ def _not_the_doc(which, controllers, parts, overrides, given, names) -> str | No
     return ", ".join(why) or None
 
 
-def judge(args, labels, done, names, left_out, wall, where, load, parts, given, which, controllers, overrides,
-          why_not=None) -> int:
+def judge(args, labels, done, names, left_out, wall, where, load, parts, given, which, controllers, overrides) -> int:
     extended = which != "paper" or bool(given)
     results = {(r.scenario, r.label): r for r in done}
     speeds = {c: [r.realtime for r in done if r.label == c and r.metrics and math.isfinite(r.realtime)
                   and load_scenario(r.scenario).dt_s == 0.001] for c in labels}
     doc = "docs/extended-benchmark.md" if extended else "docs/paper-benchmark.md"
-    why_not = why_not or _not_the_doc(which, controllers, parts, overrides, given, names)
+    why_not = _not_the_doc(which, controllers, parts, overrides, given, names)
     write = not args.no_write and why_not is None
     if not args.no_write and why_not is not None:
         what = "the loaded run" if args.load is not None else "this run"

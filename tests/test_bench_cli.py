@@ -4,6 +4,7 @@ is given is used (never silently ignored); --save/--load keep how a run was made
 rewrite the docs."""
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import subprocess
@@ -103,7 +104,7 @@ def test_gain_search_refuses_bad_arguments_at_start(args, words):
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory) -> tuple[Path, str]:
     """A tiny run with an override, saved: (the file, its printed output)."""
-    path = tmp_path_factory.mktemp("saved") / "run.pickle"
+    path = tmp_path_factory.mktemp("saved") / "run.json"
     proc = _bench(*TINY, "--set", "fsmc.kf_nm=0.5", "--save", str(path))
     assert proc.returncode == 0, proc.stderr
     assert f"saved to {path}" in proc.stdout
@@ -112,14 +113,14 @@ def saved(tmp_path_factory) -> tuple[Path, str]:
 
 def test_save_refuses_a_place_it_cannot_write_before_the_run(tmp_path):
     started = time.monotonic()
-    _refused(_bench(*TINY, "--save", str(tmp_path / "nope" / "run.pickle")), "paper_benchmark",
-             "--save", "nope/run.pickle", "does not exist")
+    _refused(_bench(*TINY, "--save", str(tmp_path / "nope" / "run.json")), "paper_benchmark",
+             "--save", "nope/run.json", "does not exist")
     _refused(_bench(*TINY, "--save", str(tmp_path)), "paper_benchmark", "--save", "not a directory")
     (tmp_path / "file").write_text("")
-    _refused(_bench(*TINY, "--save", str(tmp_path / "file" / "run.pickle")), "paper_benchmark",
+    _refused(_bench(*TINY, "--save", str(tmp_path / "file" / "run.json")), "paper_benchmark",
              "--save", "is not a directory")
     assert time.monotonic() - started < 5.0        # refused before the run, not after it
-    assert not list(tmp_path.glob("**/*.pickle"))
+    assert not list(tmp_path.glob("**/*.json"))
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere")
@@ -128,7 +129,7 @@ def test_save_refuses_an_unwritable_directory(tmp_path):
     folder.mkdir()
     folder.chmod(0o555)
     try:
-        _refused(_bench(*TINY, "--save", str(folder / "run.pickle")), "paper_benchmark", "--save", "not writable")
+        _refused(_bench(*TINY, "--save", str(folder / "run.json")), "paper_benchmark", "--save", "not writable")
     finally:
         folder.chmod(0o755)
 
@@ -154,7 +155,7 @@ def test_load_judges_the_saved_run_as_it_was_made_and_writes_no_doc(saved):
     (["--matrix", "both"], ["--matrix"]),
     (["--set", "fsmc.kf_nm=0.6"], ["was made with --set fsmc.kf_nm=0.5, not fsmc.kf_nm=0.6"]),
     (["--case", "path=line,dt=5ms"], ["was made with --case path=circle,dt=5ms"]),
-    (["--save", "again.pickle"], ["--save", "not with --load"]),
+    (["--save", "again.json"], ["--save", "not with --load"]),
     (["--workers", "2"], ["--workers: 2: not with --load: nothing runs"]),
     (["--scheduler", "tcp://127.0.0.1:8786"], ["--scheduler: tcp://127.0.0.1:8786: not with --load"]),
 ])
@@ -166,18 +167,24 @@ def test_load_refuses_arguments_that_contradict_the_file(saved, args, words):
 def test_load_refuses_a_file_it_cannot_use_in_one_line(saved, tmp_path):
     path, _ = saved
     data = path.read_bytes()
-    (tmp_path / "truncated.pickle").write_bytes(data[:len(data) // 2])
-    (tmp_path / "garbage.pickle").write_bytes(b"not a pickle at all\n")
-    (tmp_path / "dict.pickle").write_bytes(pickle.dumps({"results": []}))
-    (tmp_path / "tuple.pickle").write_bytes(pickle.dumps((1, 2, 3, 4, 5, 6)))
-    record = pickle.loads(data)
-    record["done"] = record["done"][:1]          # a result missing
-    (tmp_path / "short.pickle").write_bytes(pickle.dumps(record))
-    cases = [("missing.pickle", "no such file"), (".", "is a directory"),
-             ("truncated.pickle", "not a results file written by --save"),
-             ("garbage.pickle", "not a results file written by --save"),
-             ("dict.pickle", "another shape"), ("tuple.pickle", "wrong types"),
-             ("short.pickle", "its 1 results are not its 1 scenarios × fsmc, fsmc-paper")]
+    record = json.loads(data)
+    (tmp_path / "truncated.json").write_bytes(data[:len(data) // 2])
+    (tmp_path / "garbage.json").write_bytes(b"not JSON at all\n")
+    (tmp_path / "binary.json").write_bytes(b"\xff\xfe\x00")
+    (tmp_path / "dict.json").write_text(json.dumps({"results": []}))
+    (tmp_path / "list.json").write_text(json.dumps([record]))
+    broken = {**record, "done": [{**record["done"][0], "metrics": {"converged_rms_mm": "0.1"}}] + record["done"][1:]}
+    (tmp_path / "types.json").write_text(json.dumps(broken))
+    (tmp_path / "short.json").write_text(json.dumps({**record, "done": record["done"][:1]}))   # a result missing
+    # what --save wrote before it wrote JSON; loading it would run whatever it holds
+    (tmp_path / "old.pickle").write_bytes(pickle.dumps({"format": "fivebar_rt paper_benchmark results, format 2"}))
+    cases = [("missing.json", "no such file"), (".", "is a directory"),
+             ("truncated.json", "not a results file written by --save"),
+             ("garbage.json", "not a results file written by --save"),
+             ("binary.json", "not a results file written by --save"),
+             ("dict.json", "another shape"), ("list.json", "another shape"), ("types.json", "wrong types"),
+             ("short.json", "its 1 results are not its 1 scenarios × fsmc, fsmc-paper"),
+             ("old.pickle", "is a pickle (an older --save): not read")]
     procs = [(name, word, subprocess.Popen([sys.executable, "benchmarks/paper_benchmark.py", "--load",
                                             str(tmp_path / name)], cwd=ROOT, stdout=subprocess.PIPE,
                                            stderr=subprocess.PIPE, text=True)) for name, word in cases]

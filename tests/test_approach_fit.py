@@ -224,6 +224,13 @@ def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
     assert abs(betas[first] - truth) < 0.1 * truth, (betas[first], truth)
 
 
+def test_an_approach_refit_below_the_period_waits_one_cycle_and_is_not_off():
+    scenario = load_scenario(STALLED)   # 8 ms
+    runs = [tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", {"approach_refit_s": wait}),
+                                      scenario, "fsmc").data) for wait in ("0", "0.001")]
+    assert runs[0].converged_rms_mm > 5.0 and runs[1].converged_rms_mm < 0.1, runs
+
+
 @pytest.mark.parametrize("key", ["approach_fit", "mass_scaled_switching"])
 def test_the_options_are_config_keys_that_take_a_boolean(key):
     assert getattr(SHIPPED.fsmc, key) is True and getattr(SHIPPED.smc, key) is True

@@ -203,7 +203,8 @@ class _SlidingBase:
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
         self.fit = ApproachFit(estimate, dt) if gains.approach_fit and estimate is not None else None
         self.start_wait = gains.start_wait and self.fit is not None
-        self.stall_cycles = int(round(gains.approach_refit_s / dt)) if self.fit is not None else 0
+        refit = gains.approach_refit_s and self.fit is not None
+        self.stall_cycles = max(1, round(gains.approach_refit_s / dt)) if refit else 0   # (a time below dt is not off)
         self.predict = gains.delay_compensation
         self.hold = HoldAcceleration() if gains.hold_feedforward else None
         self.hold_model = HoldModel() if gains.hold_model else None

@@ -22,6 +22,11 @@ def free_port() -> int:
 
 PATIENT_HEARTBEAT_MS = 600
 
+# a start at rest on a 2.8× circle with a 2 kg tool, heavier links, 8 ms: the robot falls 10–30 mm behind within 0.1 s
+# and stays there, torque unclipped, outside the learning band (what approach_refit_s is for; docs/model.md)
+STALLED_CASE = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
+                "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
+
 
 def patient_profile(source: Path, directory: Path) -> Path:
     """The drive profile `source` written into `directory` with 600 ms heartbeat consumers (its EDS path made

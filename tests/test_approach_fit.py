@@ -6,6 +6,7 @@ closed loop against the same law without the options.
 """
 import numpy as np
 import pytest
+from support import STALLED_CASE
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.adapt import FIT_MIN_ROWS, ApproachFit, BaseParameterEstimate
@@ -195,18 +196,12 @@ def test_the_switching_term_grows_by_how_much_heavier_the_estimate_is_in_every_d
                                                              rel=1e-9)
 
 
-# a start at rest on a 2.8× circle with a 2 kg tool, heavier links, 8 ms: the robot falls 10–30 mm behind within
-# 0.1 s and stays there, torque unclipped, outside the learning band, so the fit taken at the path never came
-STALLED = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
-           "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
-
-
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
 def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
     """Without approach_refit_s FSMC never reaches the path (≈ 19 mm RMS) and SMC takes ≈ 1.5 s; with it both are
     within 1 mm in ≤ 1.1 s (FSMC ≈ 0.53 s, SMC ≈ 1.03 s). The first take comes off the path, after the error has not
     fallen for approach_refit_s, with the mass at P within 10 % of the plant's (≈ 1 % FSMC, 4 % SMC)."""
-    scenario = load_scenario(STALLED)
+    scenario = load_scenario(STALLED_CASE)
     wait = SHIPPED.fsmc.approach_refit_s if law == "fsmc" else SHIPPED.smc.approach_refit_s
     assert wait > 0
     betas = []
@@ -220,12 +215,12 @@ def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
     assert off.time_to_1mm_s > 1.4 and on.time_to_1mm_s < 0.75 * off.time_to_1mm_s, (off, on)
     first = next(k for k in range(1, len(betas)) if betas[k] != betas[k - 1])
     assert wait < first * scenario.dt_s < on.time_to_1mm_s   # (FSMC ≈ 0.30 s, SMC ≈ 0.77 s)
-    truth = _plant_beta(STALLED)[4]
+    truth = _plant_beta(STALLED_CASE)[4]
     assert abs(betas[first] - truth) < 0.1 * truth, (betas[first], truth)
 
 
 def test_an_approach_refit_below_the_period_waits_one_cycle_and_is_not_off():
-    scenario = load_scenario(STALLED)   # 8 ms
+    scenario = load_scenario(STALLED_CASE)   # 8 ms
     runs = [tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", {"approach_refit_s": wait}),
                                       scenario, "fsmc").data) for wait in ("0", "0.001")]
     assert runs[0].converged_rms_mm > 5.0 and runs[1].converged_rms_mm < 0.1, runs

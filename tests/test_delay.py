@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from support import code_as_of, daemon_config_copy, torque_digest, torque_digests
+from support import STALLED_CASE, code_as_of, daemon_config_copy, torque_digest, torque_digests
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
@@ -315,10 +315,8 @@ def test_planned_model_is_the_estimates_model_at_the_plans_pose_and_leaves_its_p
 
 SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
-# an approach that stalls (tests/test_approach_fit.py): what approach_refit_s acts on, which the cases above never do
-STALLED = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
-           "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
-CASES_OF = {"approach_refit_s": [(STALLED, "fsmc", {}), (STALLED, "smc", {})]}
+# an approach that stalls: what approach_refit_s acts on, which the cases above never do
+CASES_OF = {"approach_refit_s": [(STALLED_CASE, "fsmc", {}), (STALLED_CASE, "smc", {})]}
 
 
 @pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from support import STALLED_CASE
 
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import inert_options, load_controllers, with_overrides
@@ -22,10 +23,7 @@ CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")
 # a start on the path at rest (what the start wait is for)
 APPROACH = named_scenario("fig6-line-dt5-mismatch-payload")
 ON_PATH = named_scenario("fig4-circle-mismatch-payload")
-# a start at rest that a 2 kg tool holds off its path (what the refit is for)
-STALLED = load_scenario("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
-                        "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
-SCENARIO = {"start_wait": ON_PATH, "approach_refit_s": STALLED}
+SCENARIO = {"start_wait": ON_PATH, "approach_refit_s": load_scenario(STALLED_CASE)}
 
 # (option, its "on" and "off" values, the dependency's "off" overrides)
 CASES = [

@@ -104,16 +104,14 @@ import dataclasses, hashlib, sys
 import numpy as np
 from fivebar_rt.control.build import load_controllers
 from fivebar_rt.model import load_robot_config
-from fivebar_rt.scenario import named_scenario, with_changes
-if any(name.startswith("path=") for name, _, _ in CASES):   # an extended case, which load_scenario reads
-    from fivebar_rt.scenario import load_scenario as named_scenario
+from fivebar_rt.scenario import load_scenario, with_changes
 from fivebar_rt.simulate import simulate
 base = load_controllers(sys.argv[1] + "/controllers.yaml")
 robot = load_robot_config(sys.argv[1] + "/robot.yaml")
 for name, law, changes in CASES:
     gains = getattr(base, law)
     gains = dataclasses.replace(gains, **{k: v for k, v in changes.items() if hasattr(gains, k)})
-    run = simulate(robot, dataclasses.replace(base, **{law: gains}), with_changes(named_scenario(name), duration_s=1.5),
+    run = simulate(robot, dataclasses.replace(base, **{law: gains}), with_changes(load_scenario(name), duration_s=1.5),
                    law, compiled=False)
     print(hashlib.sha256(np.ascontiguousarray(np.stack([run.data["tau2"], run.data["tau5"]])).tobytes()).hexdigest())
 """

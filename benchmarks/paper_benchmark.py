@@ -247,7 +247,8 @@ def _from_json(data: dict):
         return matrix.CaseResult(**{**r, "metrics": None if m is None else TrackingMetrics(**m)})
 
     def screened(s):
-        ok = (isinstance(s, dict) and set(s) == {"name", "reason", "peak_nm"} and isinstance(s["name"], str)
+        ok = (isinstance(s, dict) and set(s) == {f.name for f in dataclasses.fields(matrix.Screened)}
+              and isinstance(s["name"], str)
               and isinstance(s["reason"], str) and _number(s["peak_nm"]))
         return matrix.Screened(**s) if ok else None
     labels, done, left_out = data["labels"], data["done"], data["left_out"]

@@ -28,6 +28,7 @@ smc:                     # sliding mode, eq. 5–6: T = T̂ − k·tanh(s/Φ)
   approach_fit: true             # least squares on each approach's torque and motion: 1.2 kg+ tools within 1 mm sooner (docs/model.md)
   start_wait: true               # and a run's start counts as an approach's end: a start at rest took the mass at P to 3 kg (docs/model.md)
   approach_refit_s: 0.2          # and the fit so far is taken where the approach stalls this long: a 2 kg tool held the robot off its path (docs/model.md)
+  approach_fit_carry: true       # and each approach's fit goes on over the run's later ones (docs/model.md)
   mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 2.8      # far from the path, approach at this joint speed (gain_search.py, docs/extended-benchmark.md)
@@ -62,6 +63,7 @@ fsmc:                    # fuzzy sliding mode: T = T̂ + k_f·T_f(s/S, ṡ/Ṡ)
   approach_fit: true             # least squares on each approach's torque and motion (docs/model.md)
   start_wait: true               # and a run's start counts as an approach's end: a start at rest took the mass at P to 3 kg (docs/model.md)
   approach_refit_s: 0.2          # and the fit so far is taken where the approach stalls this long: 19 mm RMS → 0.02 mm with a 2 kg tool (docs/model.md)
+  approach_fit_carry: true       # and each approach's fit goes on over the run's later ones: a 2 kg tool at 10 ms from rest 1.36 → 0.77 s (docs/model.md)
   mass_scaled_switching: true    # the switching term × how much heavier M̂ is than the model: with both, 40 → 3 cases miss a target (docs/model.md)
   friction_adaptation: 10.0      # adaptive Coulomb friction per motor
   approach_speed_radps: 3.0      # far from the path, approach at this joint speed

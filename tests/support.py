@@ -26,6 +26,10 @@ PATIENT_HEARTBEAT_MS = 600
 # and stays there, torque unclipped, outside the learning band (what approach_refit_s is for; docs/model.md)
 STALLED_CASE = ("path=circle,x=135mm,y=382mm,size=34mm,angle=315deg,dt=8ms,speed=2.8x,payload=2kg,mass=1.35x,"
                 "inertia=1.2x,coulomb=0.11Nm,viscous=0.014Nms")
+# a start at rest on a 2.7× lemniscate with a 2 kg tool at 10 ms: the robot falls off its path and back several times,
+# each excursion too short to fit alone (what approach_fit_carry is for; docs/model.md)
+REPEATED_CASE = ("path=lemniscate,x=159mm,y=383mm,size=30mm,aspect=0.85,dt=10ms,speed=2.7x,payload=2kg,mass=1.2x,"
+                 "inertia=1.1x,coulomb=0.1Nm,viscous=0.002Nms")
 
 
 def patient_profile(source: Path, directory: Path) -> Path:

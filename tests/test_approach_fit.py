@@ -6,7 +6,7 @@ closed loop against the same law without the options.
 """
 import numpy as np
 import pytest
-from support import STALLED_CASE
+from support import REPEATED_CASE, STALLED_CASE
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.adapt import FIT_MIN_ROWS, ApproachFit, BaseParameterEstimate
@@ -208,7 +208,8 @@ def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
 
     def on_cycle(k, step):
         betas.append(step.controller.estimate.beta[4])
-    runs = {on: simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, {} if on else {"approach_refit_s": "0"}),
+    alone = {"approach_fit_carry": "false"}   # (which also reaches the path here, from its short excursions)
+    runs = {on: simulate(ROBOT_CONFIG, with_overrides(SHIPPED, law, alone if on else {**alone, "approach_refit_s": "0"}),
                          scenario, law, on_cycle=on_cycle if on else None) for on in (False, True)}
     off, on = (tracking_metrics(runs[k].data) for k in (False, True))
     assert on.time_to_1mm_s < 1.1 and on.converged_rms_mm < 0.1, on
@@ -221,9 +222,57 @@ def test_a_stalled_approach_takes_the_fit_so_far_and_reaches_the_path(law):
 
 def test_an_approach_refit_below_the_period_waits_one_cycle_and_is_not_off():
     scenario = load_scenario(STALLED_CASE)   # 8 ms
-    runs = [tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", {"approach_refit_s": wait}),
+    runs = [tracking_metrics(simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", {"approach_refit_s": wait,
+                                                                                     "approach_fit_carry": "false"}),
                                       scenario, "fsmc").data) for wait in ("0", "0.001")]
     assert runs[0].converged_rms_mm > 5.0 and runs[1].converged_rms_mm < 0.1, runs
+
+
+@pytest.mark.parametrize("carry", [False, True])
+def test_a_carried_fit_keeps_its_rows_and_prior_over_the_next_approach(carry):
+    """At an approach's end a carried fit keeps Σ YᵀY, Σ Yᵀτ and its prior, and the next approach's rows add to
+    them (the rows of each approach's own samples: those of a fresh fit fed the same samples); without carry the
+    next approach's fit is that fresh one."""
+    d = _approach_log(HEAVY_LINE)
+    dt = load_scenario(HEAVY_LINE).dt_s
+    cycles = int(0.15 / dt)
+    estimate = BaseParameterEstimate(ROBOT, 15.0, 0.3, 2.5, dt, 1.6, 1.0)
+    fit = ApproachFit(estimate, dt, carry)
+    _feed(fit, ROBOT, d, cycles)
+    first_info, first_rhs, first_rows, prior = fit.info.copy(), fit.rhs.copy(), fit.rows, fit.prior_mean.copy()
+    assert first_rows >= FIT_MIN_ROWS
+    fit.apply()   # β̂ takes the first approach's fit
+    assert estimate.beta != prior[:5].tolist()
+    second = {k: d[k][cycles:] for k in ("th2", "th5", "tau2", "tau5")}
+    _feed(fit, ROBOT, second, cycles)
+    fresh = ApproachFit(BaseParameterEstimate(ROBOT, 15.0, 0.3, 2.5, dt, 1.6, 1.0), dt)
+    _feed(fresh, ROBOT, second, cycles)
+    if carry:
+        assert fit.rows == first_rows + fresh.rows
+        np.testing.assert_allclose(fit.info, first_info + fresh.info, rtol=1e-12)
+        np.testing.assert_allclose(fit.rhs, first_rhs + fresh.rhs, rtol=1e-12)
+        assert (fit.prior_mean == prior).all()
+    else:
+        assert fit.rows == fresh.rows
+        np.testing.assert_allclose(fit.info, fresh.info, rtol=1e-12)
+        assert (fit.prior_mean[:5] == np.array(estimate.beta)).all()
+
+
+def test_a_carried_fit_brings_a_heavy_tool_that_keeps_leaving_its_path_onto_it():
+    """A 2 kg tool at 10 ms from rest on a 2.7× lemniscate: off its path and back several times. FSMC fitting each
+    excursion alone stays within 1 mm only after ≈ 1.36 s; with the fit carried over them, ≈ 0.77 s."""
+    scenario = load_scenario(REPEATED_CASE)
+    assert SHIPPED.fsmc.approach_fit_carry and SHIPPED.smc.approach_fit_carry
+    ends = []
+
+    def on_cycle(k, step):
+        fit = step.controller.fit
+        ends.append(fit.k == 0 and fit.rows > 0)   # an approach ended and its rows were kept
+    runs = {on: simulate(ROBOT_CONFIG, with_overrides(SHIPPED, "fsmc", {"approach_fit_carry": str(on).lower()}),
+                         scenario, "fsmc", on_cycle=on_cycle if on else None) for on in (False, True)}
+    off, on = (tracking_metrics(runs[k].data) for k in (False, True))
+    assert off.time_to_1mm_s > 1.2 and on.time_to_1mm_s < 1.0 and on.converged_rms_mm < 0.1, (off, on)
+    assert sum(1 for a, b in zip(ends, ends[1:]) if b and not a) >= 2   # the rows were carried more than once
 
 
 @pytest.mark.parametrize("key", ["approach_fit", "mass_scaled_switching"])

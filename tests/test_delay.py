@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from support import STALLED_CASE, code_as_of, daemon_config_copy, torque_digest, torque_digests
+from support import REPEATED_CASE, STALLED_CASE, code_as_of, daemon_config_copy, torque_digest, torque_digests
 
 from fivebar_rt.config import CONFIG_DIR, ConfigError
 from fivebar_rt.control.base import ControlOutput, JointReference, JointState
@@ -316,13 +316,15 @@ def test_planned_model_is_the_estimates_model_at_the_plans_pose_and_leaves_its_p
 SHIPPED_CASES = [("fig5-circle", "smc", {}), ("fig6-lemniscate-2x-dt5-mismatch-payload", "fsmc", {}),
                  ("fig4-lemniscate-2x-dt5-mismatch", "smc", {})]
 # an approach that stalls: what approach_refit_s acts on, which the cases above never do
-CASES_OF = {"approach_refit_s": [(STALLED_CASE, "fsmc", {}), (STALLED_CASE, "smc", {})]}
+# and one that leaves its path several times: what approach_fit_carry acts on
+CASES_OF = {"approach_refit_s": [(STALLED_CASE, "fsmc", {}), (STALLED_CASE, "smc", {})],
+            "approach_fit_carry": [(REPEATED_CASE, "fsmc", {})]}
 
 
 @pytest.mark.parametrize("before, option", [("5dc05ac", "hold_model"), ("4189f62", "reference_preview"),
                                             ("0b71133", "observer_hold_mean"), ("4c6b5a6", "approach_decel_radps2"),
                                             ("fe9ccdf", "hold_friction and start_wait"), ("0ffd18f", "planned_model"),
-                                            ("6d14f95", "approach_refit_s")])
+                                            ("6d14f95", "approach_refit_s"), ("045b7d5", "approach_fit_carry")])
 def test_off_gives_the_torques_of_the_code_before_the_option_bit_for_bit(tmp_path, before, option):
     """The old tree's shipped gains (which do not have the option: off) in both trees."""
     tree = code_as_of(before, tmp_path, f"the code before {option}")

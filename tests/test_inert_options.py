@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from support import STALLED_CASE
+from support import REPEATED_CASE, STALLED_CASE
 
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import inert_options, load_controllers, with_overrides
@@ -17,19 +17,23 @@ from fivebar_rt.model import load_robot_config
 from fivebar_rt.scenario import load_scenario, named_scenario
 from fivebar_rt.simulate import simulate
 
+# the shipped options that need approach_fit, in the order check-config names them
+WITH_THE_FIT = ("start_wait", "approach_refit_s", "approach_fit_carry")
 ROBOT_CONFIG = load_robot_config(CONFIG_DIR / "robot.yaml")
 CONTROLLERS = load_controllers(CONFIG_DIR / "controllers.yaml")
 # a 13 cm start with a tool at 5 ms: an approach (the fit), the path (the estimate, the preview); and
 # a start on the path at rest (what the start wait is for)
 APPROACH = named_scenario("fig6-line-dt5-mismatch-payload")
 ON_PATH = named_scenario("fig4-circle-mismatch-payload")
-SCENARIO = {"start_wait": ON_PATH, "approach_refit_s": load_scenario(STALLED_CASE)}
+SCENARIO = {"start_wait": ON_PATH, "approach_refit_s": load_scenario(STALLED_CASE),
+            "approach_fit_carry": load_scenario(REPEATED_CASE)}
 
 # (option, its "on" and "off" values, the dependency's "off" overrides)
 CASES = [
     ("approach_fit", "true", "false", {"model_adaptation_per_s": "0"}),
     ("start_wait", "true", "false", {"approach_fit": "false"}),
     ("approach_refit_s", "0.2", "0", {"approach_fit": "false"}),
+    ("approach_fit_carry", "true", "false", {"approach_fit": "false"}),
     ("mass_scaled_switching", "true", "false", {"model_adaptation_per_s": "0"}),
     ("model_residual_hz", "10", "0", {"model_adaptation_per_s": "0"}),
     ("model_metric_window_s", "1", "0", {"model_adaptation_per_s": "0"}),
@@ -90,9 +94,9 @@ def test_check_config_and_run_name_an_inert_option_and_accept_the_file(tmp_path)
     assert checked.returncode == 0, checked.stderr
     notes = [line for line in checked.stdout.splitlines() if ": note: " in line]
     assert notes == [f"{f}: note: {law}.{key}: has no effect without {law}.approach_fit"
-                     for f in (controllers, daemon) for law in ("smc", "fsmc") for key in ("start_wait", "approach_refit_s")]
+                     for f in (controllers, daemon) for law in ("smc", "fsmc") for key in WITH_THE_FIT]
     ran = subprocess.run([*cli, "run", "--sim", "--config", str(daemon), "--duration", "0.2",
                           "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300)
     assert ran.returncode == 0, ran.stderr
-    assert ran.stderr.splitlines()[:2] == [f"fivebar-rt: note: fsmc.{key}: has no effect without fsmc.approach_fit"
-                                           for key in ("start_wait", "approach_refit_s")]
+    assert ran.stderr.splitlines()[:3] == [f"fivebar-rt: note: fsmc.{key}: has no effect without fsmc.approach_fit"
+                                           for key in WITH_THE_FIT]

@@ -275,8 +275,9 @@ class ApproachFit:
     around the estimate's β with σⱼ (and FIT_FRICTION_SCALE) as its prior, so a path that excites a
     direction little leaves it where it was."""
 
-    def __init__(self, estimate: BaseParameterEstimate, dt: float):
+    def __init__(self, estimate: BaseParameterEstimate, dt: float, carry: bool = False):
         self.estimate, self.dt = estimate, dt
+        self.carry = carry   # an approach's end keeps the rows: the next approach's fit is of all the run's
         self.h = max(1, round(FIT_HALF_WIDTH_S / dt))
         self.every = max(1, round(FIT_ROW_EVERY_S / dt))
         self.span = 2 * self.h + 1
@@ -289,16 +290,21 @@ class ApproachFit:
         self.reset()
 
     def reset(self) -> None:
+        self.info = np.zeros((9, 9))
+        self.rhs = np.zeros(9)
+        self.rows = 0
+        self.prior_mean: np.ndarray | None = None
+        self._restart()
+
+    def _restart(self) -> None:
+        """A new approach: its rows' samples start over (an approach's samples are not the last one's)."""
         self.k = 0
         n = self.span
         self.angles = [(0.0, 0.0)] * n
         self.integrals = [(0.0, 0.0)] * n
         self.poses: list = [None] * n
-        self.i1 = [0.0, 0.0]   # ∫τ and ∫∫τ since the fit started
+        self.i1 = [0.0, 0.0]   # ∫τ and ∫∫τ since the approach started
         self.i2 = [0.0, 0.0]
-        self.info = np.zeros((9, 9))
-        self.rhs = np.zeros(9)
-        self.rows = 0
 
     def observe(self, th2: float, th5: float, ls, acting2: float, acting5: float) -> None:
         """This sample (the encoder angles, their link state) and the torque that acted since the last one."""
@@ -312,7 +318,7 @@ class ApproachFit:
         slot = k % n
         self.angles[slot], self.integrals[slot], self.poses[slot] = (th2, th5), (i2[0], i2[1]), ls
         self.k = k + 1
-        if k == 0:   # the prior is the estimate the approach began with, whatever is taken of the fit on the way
+        if self.prior_mean is None:   # the prior: the estimate the fit began with, whatever is taken on the way
             self.prior_mean = np.array(list(self.estimate.beta) + [0.0] * 4)
         if k >= 2 * self.h and (k - 2 * self.h) % self.every == 0:
             self._row(slot, (k - self.h) % n, (k - 2 * self.h) % n)
@@ -340,9 +346,12 @@ class ApproachFit:
         self.rows += 1
 
     def apply(self) -> tuple[float, float] | None:
-        """`take`, and start a new fit."""
+        """`take` at an approach's end; then a new fit, or with `carry` the same one for the next approach."""
         found = self.take()
-        self.reset()
+        if self.carry:
+            self._restart()
+        else:
+            self.reset()
         return found
 
     def take(self) -> tuple[float, float] | None:

@@ -86,6 +86,10 @@ class SlidingGains:
     # clipped torque acting, the estimate takes the fit so far (which goes on). A tool the model lacks can hold the
     # robot off its path, where the fit would otherwise never be taken (0 = at an approach's end only)
     approach_refit_s: float = checked(0.0, Range(0.0, 10.0, "s"), "a time in seconds (0 = off)")
+    # true (with approach_fit): an approach's end keeps the fit's rows, so each later approach takes the fit of all
+    # the run's approaches. A heavy tool at 10 ms starting at rest falls off its path and back several times, each
+    # excursion too short to fit alone (false: each approach fits its own rows)
+    approach_fit_carry: bool = False
     # true (with approach_fit): a run's start counts as an approach's end, and the gradient waits as after one (its
     # filters start from 0; a start at rest on a moving reference is on the path with s far off the surface)
     start_wait: bool = False
@@ -122,11 +126,12 @@ class SlidingGains:
         found = []
         if not self.model_adaptation_per_s:
             found += [f"{law}.{key}: has no effect without {law}.model_adaptation_per_s > 0 (the estimate it acts on)"
-                      for key in ("approach_fit", "start_wait", "approach_refit_s", "mass_scaled_switching",
-                                  "model_residual_hz", "model_metric_window_s") if getattr(self, key)]
+                      for key in ("approach_fit", "start_wait", "approach_refit_s", "approach_fit_carry",
+                                  "mass_scaled_switching", "model_residual_hz", "model_metric_window_s")
+                      if getattr(self, key)]
         elif not self.approach_fit:
             found += [f"{law}.{key}: has no effect without {law}.approach_fit"
-                      for key in ("start_wait", "approach_refit_s") if getattr(self, key)]
+                      for key in ("start_wait", "approach_refit_s", "approach_fit_carry") if getattr(self, key)]
         if self.approach_decel_radps2 and not self.approach_speed_radps:
             found.append(f"{law}.approach_decel_radps2: has no effect without {law}.approach_speed_radps > 0 "
                          "(the approach surface it brakes)")
@@ -201,7 +206,8 @@ class _SlidingBase:
         estimate = self.estimate
         self.model_mass = estimate.model_mass if gains.mass_scaled_switching and estimate is not None else None
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
-        self.fit = ApproachFit(estimate, dt) if gains.approach_fit and estimate is not None else None
+        self.fit = (ApproachFit(estimate, dt, gains.approach_fit_carry)
+                    if gains.approach_fit and estimate is not None else None)
         self.start_wait = gains.start_wait and self.fit is not None
         refit = gains.approach_refit_s and self.fit is not None
         self.stall_cycles = max(1, round(gains.approach_refit_s / dt)) if refit else 0   # (a time below dt is not off)

@@ -94,7 +94,8 @@ def write(results, names, labels, checks, left_out, wall, where, load, which) ->
         f"(inverse dynamics of the scaled robot with the payload, plus its friction) peaks at ≤ "
         f"{matrix.CARRY_FRACTION:.0%} of the torque limit. The first {matrix.RATE_PAIRS} kept cases also run at "
         "1 ms and at 10 ms (the limit-cycle target compares the pairs). Held-back cases come from the same ranges: "
-        "nothing here was tuned on this sample.",
+        "nothing here was tuned on this sample. `paper_benchmark.py --draw N --seed S` draws and screens N more "
+        "the same way, with a seed of one's own, and judges them.",
         "",
         f"Of the {matrix.CANDIDATES} candidates, {matrix.CANDIDATES - len(left_out)} are kept; "
         f"{len(left_out)} are left out ({', '.join(f'{v} by the {k}' for k, v in reasons.items())}), listed at the end.",

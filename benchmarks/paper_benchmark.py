@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/paper_benchmark.py --filter fig5 --controllers fsmc --set fsmc.kf_nm=3.5
     .venv/bin/python benchmarks/paper_benchmark.py --matrix both         # + the extended matrix: issue 12's targets
     .venv/bin/python benchmarks/paper_benchmark.py --case 'path=rectangle,dt=7ms,speed=2.3,payload=1.7kg'
+    .venv/bin/python benchmarks/paper_benchmark.py --draw 1000 --seed 2027   # held-out cases of the same ranges
     .venv/bin/python benchmarks/paper_benchmark.py --matrix extended --scheduler tcp://127.0.0.1:8786
 
 Cases run as independent tasks through fivebar_rt/sweep.py: local processes (--workers, default the CPU
@@ -154,6 +155,10 @@ def main(argv=None):
     parser.add_argument("--case", action="append", default=[], metavar="KEY=VALUE,...",
                         help="run this extended case (any in the ranges, e.g. 'dt=7ms,speed=2.3,payload=1.7kg'); repeatable")
     parser.add_argument("--cases", metavar="FILE.yaml", help="run the extended cases listed in this YAML file")
+    parser.add_argument("--draw", type=int, metavar="N",
+                        help="run the cases of N drawn afresh from the extended ranges (extended.sample(N, --seed)) "
+                             "that the workspace and motors allow: a held-out check beside the public matrix")
+    parser.add_argument("--seed", type=int, metavar="S", help="the seed of --draw (a seed of one's own)")
     parser.add_argument("--controllers", default=None, help=f"comma-separated (default {DEFAULT_CONTROLLERS})")
     parser.add_argument("--set", action="append", default=[], metavar="CTL.KEY=VALUE",
                         help="gain override of a controller among --controllers, e.g. fsmc.kf_nm=3.5; repeatable")
@@ -306,7 +311,7 @@ def _load(path: str) -> dict:
 
 def _made(args, controllers, parts, overrides, names) -> dict:
     """How a run was made, as a --save file records it."""
-    given = bool(args.case or args.cases)
+    given = bool(args.case or args.cases or args.draw)
     return {"matrix": args.matrix or DEFAULT_MATRIX, "controllers": controllers, "filter": parts,
             "cases": names if given else None, "overrides": overrides}
 
@@ -346,6 +351,9 @@ def run(args) -> int:
         for flag, value in (("--workers", args.workers), ("--jobs", args.jobs), ("--scheduler", args.scheduler)):
             if value is not None:
                 raise ConfigError(flag, str(value), "not with --load: nothing runs, the loaded results are judged")
+        for flag, value in (("--draw", args.draw), ("--seed", args.seed)):
+            if value is not None:
+                raise ConfigError(flag, str(value), "not with --load: the loaded file names the cases it ran")
         data = _load(args.load)
         controllers, parts, overrides, given, which, labels = _from_file(args, data)
         done, names = data["done"], data["names"]
@@ -358,12 +366,13 @@ def run(args) -> int:
     if (args.case or args.cases) and (args.filter is not None or args.matrix is not None):
         raise ConfigError("--case" if args.case else "--cases", "", f"runs the cases it names: "
                           f"{'--filter' if args.filter is not None else '--matrix'} goes with a matrix, not with it")
+    _check_draw(args)
     controllers = _controllers(args.controllers if args.controllers is not None else DEFAULT_CONTROLLERS)
     which = args.matrix or DEFAULT_MATRIX
     parts = [p for p in (args.filter or "").split(",") if p]
     overrides = _overrides(args.set, controllers)
     given = list(args.case) + (load_cases(args.cases) if args.cases else [])
-    extended = which != "paper" or bool(given)
+    extended = which != "paper" or bool(given) or args.draw is not None
     labels = matrix.labels_for(controllers, overrides, paper_fsmc=extended and "fsmc" in controllers)
     if args.save is not None:
         _check_save(args.save)
@@ -372,6 +381,12 @@ def run(args) -> int:
         left_out: list = []
         if given:
             names = matrix.check_cases(given, "--cases" if args.cases and not args.case else "--case")
+        elif args.draw is not None:
+            names, left_out = matrix.drawn(pool, args.draw, args.seed)
+            if not names:
+                raise ConfigError("--draw", str(args.draw), f"none of the cases drawn with --seed {args.seed} is "
+                                                            "runnable (all left out by the workspace or the motors)")
+            given = names
         else:
             names = matrix.paper_names(parts) if which in ("paper", "both") else []
             if which in ("extended", "both"):
@@ -400,11 +415,31 @@ def run(args) -> int:
     return code
 
 
+MAX_DRAW = 100_000   # cases: a typo of a few digits is refused, not screened for hours
+
+
+def _check_draw(args) -> None:
+    """--draw N and --seed S go together, and with no other choice of cases."""
+    if args.draw is None and args.seed is None:
+        return
+    if args.seed is None or args.draw is None:
+        flag, value, other = ("--draw", args.draw, "--seed S") if args.seed is None else ("--seed", args.seed, "--draw N")
+        raise ConfigError(flag, str(value), f"goes with {other} (N cases drawn with seed S)")
+    if not 1 <= args.draw <= MAX_DRAW:
+        raise ConfigError("--draw", str(args.draw), f"expected a number of cases from 1 to {MAX_DRAW}")
+    if args.seed < 0:
+        raise ConfigError("--seed", str(args.seed), "expected a non-negative integer")
+    for flag, value in (("--case", args.case), ("--cases", args.cases), ("--matrix", args.matrix),
+                        ("--filter", args.filter)):
+        if value:
+            raise ConfigError("--draw", str(args.draw), f"runs the cases it draws: not with {flag}")
+
+
 def _not_the_doc(which, controllers, parts, overrides, given, names) -> str | None:
     """Why this run is not the one docs/*.md describes (None: it is): the whole matrix, ctc, smc and fsmc,
     the shipped gains."""
     if given:
-        return "a run of --case/--cases, not a matrix"
+        return "a run of --case, --cases or --draw, not a matrix"
     why = []
     if parts:
         why.append(f"--filter {','.join(parts)}")

@@ -4,7 +4,8 @@
   start turned, in 15° steps, to the nearest direction the workspace allows) and the motors able to carry
   it: the reference's torque on the TRUE plant (inverse dynamics of the scaled robot with the payload, plus
   the plant's friction) peaking at ≤ `CARRY_FRACTION` of the torque limit.
-- `extended_matrix(sweep)`: the public extended matrix: `extended.sample(CANDIDATES, SEED)` screened, plus
+- `drawn(sweep, n, seed)`: the cases of `extended.sample(n, seed)` that `screen` keeps.
+- `extended_matrix(sweep)`: the public extended matrix: `drawn(sweep, CANDIDATES, SEED)`, plus
   `RATE_PAIRS` of its cases again at 1 ms and at 10 ms (the limit-cycle target compares them).
 - `run_task((scenario, label, controller, overrides))`: one closed-loop run → `CaseResult`.
 - `targets(...)`: issue 12's figures for FSMC, each PASS/FAIL.
@@ -143,17 +144,24 @@ def check_cases(texts, source: str = "--case") -> list[str]:
     return names
 
 
+def drawn(sweep, n: int, seed: int, desc: str | None = None) -> tuple[list[str], list[Screened]]:
+    """(the names of the cases of `extended.sample(n, seed)` that `screen` keeps, each once; those it leaves out
+    and why). With a seed of one's own: cases from the same ranges, held out of the public matrix."""
+    screened = sweep.map(screen, sample(n, seed), desc=desc or f"screening {n} drawn cases")
+    kept = list(dict.fromkeys(s.name for s in screened if not s.reason))   # (a turned start can meet another)
+    return kept, [s for s in screened if s.reason]
+
+
 def extended_matrix(sweep) -> tuple[list[str], list[Screened]]:
     """(the public extended matrix's scenario names, the candidates left out and why)."""
-    screened = sweep.map(screen, sample(CANDIDATES, SEED), desc="screening the extended sample")
-    kept = [s.name for s in screened if not s.reason]
+    kept, left_out = drawn(sweep, CANDIDATES, SEED, "screening the extended sample")
     twins = []
     for name in kept[:RATE_PAIRS]:
         for dt in (1.0, 10.0):
             twin = case_name(with_values(parse_case(name), dt_ms=dt))
             if twin not in kept and twin not in twins:
                 twins.append(twin)
-    return kept + twins, [s for s in screened if s.reason]
+    return kept + twins, left_out
 
 
 def rate_pairs(names) -> list[tuple[str, str]]:

@@ -143,7 +143,7 @@ def test_load_judges_the_saved_run_as_it_was_made_and_writes_no_doc(saved):
     assert _row(proc.stdout, "fsmc-paper") == _row(printed, "fsmc-paper")
     note = [line for line in proc.stdout.splitlines() if line.startswith("not writing docs/")]
     assert note == ["not writing docs/extended-benchmark.md: the loaded run is not the one it describes "
-                    "(a run of --case/--cases, not a matrix), as with --no-write"]
+                    "(a run of --case, --cases or --draw, not a matrix), as with --no-write"]
     assert {p: p.read_bytes() for p in docs} == docs
     # what the file records, given again, agrees
     assert _bench("--load", str(path), "--controllers", "fsmc", "--set", "fsmc.kf_nm=0.5", "--case", CASE,

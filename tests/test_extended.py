@@ -2,6 +2,7 @@
 `polyline` path kind (C2-blended corners)."""
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -233,6 +234,50 @@ def test_the_benchmark_runs_a_held_back_case_and_judges_it():
     assert "| fsmc | " in out and "| fsmc-paper | " in out
     assert "[PASS] every case converges" in out or "[FAIL] every case converges" in out
     assert "2 runs (1 extended, 0 paper scenarios)" in out
+
+
+class _InProcess:
+    """A sweep run in this process (`fivebar_rt.sweep.Sweep`'s map, without the workers)."""
+    def map(self, fn, tasks, desc=""):
+        return [fn(t) for t in tasks]
+
+
+def test_drawn_cases_are_a_seed_s_screened_sample_each_once():
+    kept, left_out = matrix.drawn(_InProcess(), 24, 2027)
+    assert (kept, left_out) == matrix.drawn(_InProcess(), 24, 2027)   # the seed makes the draw
+    assert len(kept) + len(left_out) >= 24 and len(set(kept)) == len(kept) and left_out   # (24: some are left out)
+    assert matrix.check_cases(kept) == kept   # each one runnable, and in the ranges
+    assert all(s.reason.startswith(("workspace: ", "motors: ")) for s in left_out)
+    public = set(matrix.extended_matrix(_InProcess())[0])
+    assert not public & set(kept) and set(matrix.drawn(_InProcess(), 24, 2028)[0]) != set(kept)
+
+
+def test_the_benchmark_runs_drawn_cases_and_names_them_in_its_record(tmp_path):
+    saved = tmp_path / "drawn.json"
+    proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", "--draw", "3", "--seed", "7",
+                           "--controllers", "fsmc", "--workers", "1", "--no-write", "--save", str(saved)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    kept, left_out = matrix.drawn(_InProcess(), 3, 7)
+    assert f"{2 * len(kept)} runs ({len(kept)} extended, 0 paper scenarios)" in proc.stdout
+    assert f"{len(left_out)} candidates left out" in proc.stdout
+    assert json.loads(saved.read_text())["made"]["cases"] == kept   # --load judges the same cases again
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--draw", "5"], "--draw: 5: goes with --seed S (N cases drawn with seed S)"),
+    (["--seed", "5"], "--seed: 5: goes with --draw N (N cases drawn with seed S)"),
+    (["--draw", "0", "--seed", "1"], "--draw: 0: expected a number of cases from 1 to 100000"),
+    (["--draw", "3", "--seed", "-1"], "--seed: -1: expected a non-negative integer"),
+    (["--draw", "3", "--seed", "1", "--matrix", "both"], "--draw: 3: runs the cases it draws: not with --matrix"),
+    (["--draw", "3", "--seed", "1", "--case", "dt=5ms"], "--draw: 3: runs the cases it draws: not with --case"),
+    (["--draw", "3", "--seed", "1", "--load", "x.json"], "--draw: 3: not with --load: the loaded file names the cases it ran"),
+])
+def test_the_benchmark_refuses_a_draw_it_cannot_make_in_one_line(args, message):
+    proc = subprocess.run([sys.executable, "benchmarks/paper_benchmark.py", *args, "--no-write"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"paper_benchmark: error: {message}"]
 
 
 def test_simulate_and_check_config_take_a_case_and_a_polyline(tmp_path, capsys):

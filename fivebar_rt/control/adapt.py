@@ -273,7 +273,8 @@ class ApproachFit:
     the one sent at k−2). A row per axis every FIT_ROW_EVERY_S, at the pose of its middle sample (in numpy:
     rows come on approaches only, at most one a cycle and every 5 ms at 1 kHz); the fit is Bayesian
     around the estimate's β with σⱼ (and FIT_FRICTION_SCALE) as its prior, so a path that excites a
-    direction little leaves it where it was."""
+    direction little leaves it where it was. Each approach's end starts a new fit, or with `carry` keeps the sums
+    and the prior, so that the next approach's end takes the fit of all the run's approaches."""
 
     def __init__(self, estimate: BaseParameterEstimate, dt: float, carry: bool = False):
         self.estimate, self.dt = estimate, dt

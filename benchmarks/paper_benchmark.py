@@ -429,9 +429,9 @@ def _check_draw(args) -> None:
         raise ConfigError("--draw", str(args.draw), f"expected a number of cases from 1 to {MAX_DRAW}")
     if args.seed < 0:
         raise ConfigError("--seed", str(args.seed), "expected a non-negative integer")
-    for flag, value in (("--case", args.case), ("--cases", args.cases), ("--matrix", args.matrix),
+    for flag, value in (("--case", args.case or None), ("--cases", args.cases), ("--matrix", args.matrix),
                         ("--filter", args.filter)):
-        if value:
+        if value is not None:   # (an empty --filter too: it goes with a matrix, as with --case)
             raise ConfigError("--draw", str(args.draw), f"runs the cases it draws: not with {flag}")
 
 

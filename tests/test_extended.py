@@ -270,6 +270,7 @@ def test_the_benchmark_runs_drawn_cases_and_names_them_in_its_record(tmp_path):
     (["--draw", "3", "--seed", "-1"], "--seed: -1: expected a non-negative integer"),
     (["--draw", "3", "--seed", "1", "--matrix", "both"], "--draw: 3: runs the cases it draws: not with --matrix"),
     (["--draw", "3", "--seed", "1", "--case", "dt=5ms"], "--draw: 3: runs the cases it draws: not with --case"),
+    (["--draw", "3", "--seed", "1", "--filter", ""], "--draw: 3: runs the cases it draws: not with --filter"),
     (["--draw", "3", "--seed", "1", "--load", "x.json"], "--draw: 3: not with --load: the loaded file names the cases it ran"),
 ])
 def test_the_benchmark_refuses_a_draw_it_cannot_make_in_one_line(args, message):

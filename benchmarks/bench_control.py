@@ -10,7 +10,9 @@ The rows are timed in rounds (a slice of every row per round), so a burst of
 other work hits every row alike. Each control step is fed the measured angles
 of a closed-loop simulation of its own law (fig4-circle-mismatch), cycle by
 cycle: the step on the path, estimates learning, as in the loop.
-Writes docs/performance.md up to its "Offline simulation speed" section, which
+When the control path runs compiled (fivebar_rt/native.py), the control step rows are timed again in a
+child process running its Python source (FIVEBAR_PURE_PYTHON=1), each form against its own process's
+baseline. Writes docs/performance.md up to its "Offline simulation speed" section, which
 benchmarks/bench_sim.py writes, unless --no-write.
 """
 from __future__ import annotations
@@ -18,14 +20,18 @@ from __future__ import annotations
 import argparse
 import datetime
 import gc
+import json
 import math
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from fivebar_rt import native
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.base import JointReference
 from fivebar_rt.control.build import build_controller, load_controllers
@@ -78,6 +84,15 @@ def timed(rows, samples, rounds):
     return {name: (np.median(t) / 1e3, np.percentile(t, 99) / 1e3) for name, t in times.items()}
 
 
+def _source_rows(args) -> list[tuple[str, float, float]]:
+    """The rows timed by a child process running the control path's Python source."""
+    cmd = [sys.executable, __file__, "--json", "--samples", str(args.samples), "--rounds", str(args.rounds)]
+    if args.cpu is not None:
+        cmd += ["--cpu", str(args.cpu)]
+    out = subprocess.run(cmd, env={**os.environ, native.PURE_ENV: "1"}, capture_output=True, text=True, check=True)
+    return [tuple(row) for row in json.loads(out.stdout)]
+
+
 def bare_python(_i, a=1.0001, b=0.9999):
     x = 0.0
     for _ in range(6):
@@ -92,6 +107,7 @@ def main(argv=None):
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--cpu", type=int, help="run on this CPU only (away from a real-time process on another)")
+    parser.add_argument("--json", action="store_true", help="print the rows as JSON (the source rows' child process)")
     args = parser.parse_args(argv)
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
@@ -123,11 +139,21 @@ def main(argv=None):
                      replayed_step(robot_config, controllers, scenario, name)))
     results = timed(rows, args.samples, args.rounds)
     rows = [(what, *results[what]) for what, _ in rows]
+    if args.json:
+        print(json.dumps(rows))
+        return
+    form = native.status()
+    source = _source_rows(args) if native.USED else []
 
     base = rows[0][1]
     lines = ["| what | median (µs) | p99 (µs) | median / bare-Python baseline |", "|---|---|---|---|"]
     lines += [f"| {what} | {med:.2f} | {p99:.2f} | {med / base:.1f}× |" for what, med, p99 in rows]
+    if source:
+        source_base = source[0][1]
+        lines += [f"| {what}, Python source (its process's baseline {source_base:.2f} µs) | {med:.2f} | {p99:.2f} "
+                  f"| {med / source_base:.1f}× |" for what, med, p99 in source if what.startswith("control step")]
     text = "\n".join(lines)
+    print(f"control path: {form}")
     print(text)
     if not args.no_write:
         old = DOC.read_text() if DOC.exists() else ""
@@ -141,6 +167,9 @@ def main(argv=None):
             f"    .venv/bin/python benchmarks/bench_control.py --samples {args.samples} --rounds {args.rounds}"
             + (f" --cpu {args.cpu}" if args.cpu is not None else ""),
             "",
+            f"The control path ran {form} (fivebar_rt/native.py)"
+            + ("; the rows marked \"Python source\" ran its source in a child process after the others, each "
+               "against its own process's baseline." if source else ".") + " "
             f"{args.samples} calls per row in {args.rounds} rounds over all rows (a burst of other work hits "
             "every row alike), gc disabled during timing, median and p99 per call. Each control step row "
             "replays, cycle by cycle, the measured angles of a closed-loop simulation of its own law on "

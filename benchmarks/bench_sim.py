@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fivebar_rt import native
 from fivebar_rt.config import CONFIG_DIR
 from fivebar_rt.control.build import load_controllers
 from fivebar_rt.model import load_robot_config
@@ -166,7 +167,7 @@ def main(argv=None):
         "",
         f"Measured {datetime.date.today()} on {platform.node()} ({os.cpu_count()} vCPUs, Python "
         f"{platform.python_version()}, numba {__import__('numba').__version__}, load average {load:.1f} "
-        "from other work) with",
+        f"from other work; the control path {native.status()}: fivebar_rt/native.py) with",
         "",
         f"    .venv/bin/python benchmarks/bench_sim.py --scenario {args.scenario} --repeats {args.repeats}"
         + (f" --cpu {args.cpu}" if args.cpu is not None else ""),
@@ -190,7 +191,7 @@ def main(argv=None):
         "numba through `register_jitable`, one source for both plants; tests hold them equal to 1e-12 "
         "(tests/test_plant_compiled.py; bitwise equal on this machine). It is used whenever numba is "
         "installed (`pip install -e '.[fast]'`; the test extra pulls it); `Plant(..., compiled=False)` and "
-        "`simulate(..., compiled=False)` force the pure one. What is left per cycle is the Python control "
+        "`simulate(..., compiled=False)` force the pure one. What is left per cycle is the control "
         "step (bench_control.py's rows) and one call into the compiled plant.",
         "",
         "Start-up, each in a fresh process:",

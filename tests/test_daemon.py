@@ -328,15 +328,26 @@ def test_a_control_law_too_slow_for_the_period_is_a_timing_fault(daemon_on_sim):
     """Each cycle burns 1.2 ms of this thread's CPU: the loop's own code is too slow, the robot stops (exit 13)
     within half the judging window. Host pauses, by contrast, are counted but not faulted."""
     daemon, drives, master = daemon_on_sim(duration_s=3.0, overrun_streak=5)
-    compute = daemon.step.compute
 
-    def slow_compute(*args):
-        spin_until = time.thread_time_ns() + 1_200_000
-        while time.thread_time_ns() < spin_until:
-            pass
-        return compute(*args)
+    class SlowStep:
+        """The daemon's control step with a slow compute (a compiled step's methods cannot be replaced)."""
 
-    daemon.step.compute = slow_compute
+        def __init__(self, step):
+            object.__setattr__(self, "step", step)
+
+        def __getattr__(self, name):
+            return getattr(self.step, name)
+
+        def __setattr__(self, name, value):
+            setattr(self.step, name, value)
+
+        def compute(self, *args):
+            spin_until = time.thread_time_ns() + 1_200_000
+            while time.thread_time_ns() < spin_until:
+                pass
+            return self.step.compute(*args)
+
+    daemon.step = SlowStep(daemon.step)
     outcome = daemon.run()
     assert daemon.fault is Fault.OVERRUN_STREAK, outcome.reason
     assert outcome.exit_code == FaultClass.TIMING == 13

@@ -188,11 +188,15 @@ def test_fast_path_is_exact_on_its_nodes():
             assert surface(s, sdot) == pytest.approx(paper_fuzzy().infer(s, sdot), abs=1e-12)
 
 
-def test_fast_path_measures_its_error_only_when_asked(monkeypatch):
+def test_fast_path_measures_its_error_only_when_asked():
     """Building a surface (every FSMC run and daemon start) skips the 600k-call error measurement."""
     calls = []
-    monkeypatch.setattr(FuzzySurface, "_measure_error", lambda self: calls.append(1) or 1.23e-4)
-    surface = FuzzySurface(UNEVEN, 8)
+
+    class Counted(FuzzySurface):   # (a compiled class's methods cannot be patched; a subclass overrides them)
+        def _measure_error(self):
+            calls.append(1)
+            return 1.23e-4
+    surface = Counted(UNEVEN, 8)
     assert calls == [] and surface(0.3, -0.2) == pytest.approx(UNEVEN.infer(0.3, -0.2), abs=1e-2)
     assert surface.max_error == surface.max_error == 1.23e-4 and calls == [1]   # measured once
 

@@ -93,10 +93,15 @@ def test_the_rate_and_floor_are_config_keys_with_ranges():
         with_overrides(SHIPPED, "smc", {"model_floor_nm": "0"})
 
 
-def _run(law: str, scenario: str, **gains):
+def _run(law: str, scenario: str, on_cycle=None, **gains):
     c = with_overrides(SHIPPED, law, {k: str(v) for k, v in gains.items()})
-    run = simulate(ROBOT_CONFIG, c, load_scenario(scenario), law, compiled=False)
+    run = simulate(ROBOT_CONFIG, c, load_scenario(scenario), law, compiled=False, on_cycle=on_cycle)
     return tracking_metrics(run.data)
+
+
+def _beta_trace(trace: list):
+    """An `on_cycle` that appends the estimate's β after each cycle to `trace`."""
+    return lambda k, step: trace.append(list(step.controller.estimate.beta))
 
 
 # the options that came after the residual and the metric, off: their tests measure each alone
@@ -135,22 +140,16 @@ TOOL_AFTER_APPROACH = "path=line,start=fig5,dt=2ms,speed=1.5,payload=1.5kg,mass=
 
 
 @pytest.mark.parametrize("law", ["smc", "fsmc"])
-def test_learning_on_the_residual_torque_does_not_overshoot_the_tool_mass(law, monkeypatch):
+def test_learning_on_the_residual_torque_does_not_overshoot_the_tool_mass(law):
     """A 1.5 kg tool found at the end of a 13 cm approach. Learning on slope·s, the mass at P keeps rising
     while s decays after the model is right (half as much again as the plant's); learning on the residual
     of M·ṡ = switch − Δ (model_residual_hz) it stops at the plant's, and the error over the second half
     is less than half."""
     peaks, metrics = {}, {}
-    original = BaseParameterEstimate.model
     for hz in (0, 10):
-        trace = []
-
-        def model(self, ls, w2, w5, trace=trace):
-            trace.append(self.beta[4])
-            return original(self, ls, w2, w5)
-        monkeypatch.setattr(BaseParameterEstimate, "model", model)
-        metrics[hz] = _run(law, TOOL_AFTER_APPROACH, model_residual_hz=hz, **LATER_OFF)
-        peaks[hz] = max(trace)
+        trace: list = []
+        metrics[hz] = _run(law, TOOL_AFTER_APPROACH, _beta_trace(trace), model_residual_hz=hz, **LATER_OFF)
+        peaks[hz] = max(beta[4] for beta in trace)
     plant = load_scenario(TOOL_AFTER_APPROACH).plant
     truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[4]
     assert peaks[0] > 1.3 * truth
@@ -251,19 +250,15 @@ def test_the_metric_stays_between_zero_and_its_prior_at_10_ms():
 LINKS_AT_10_MS = "path=lemniscate,x=170mm,y=345mm,size=45mm,dt=10ms,speed=2x,payload=0.3kg,mass=1.3x,inertia=1.3x,coulomb=0.1Nm"
 
 
-def test_the_metric_learns_the_heavier_links_at_10_ms(monkeypatch):
+def test_the_metric_learns_the_heavier_links_at_10_ms():
     """Links ×1.3 and a light tool at 10 ms, where the error is what the model does not know: with the metric
     the estimate ends at most 0.75× as far from the plant's β (in units of σ; measured 0.32 against 0.47) and
     the error over the second half is lower (0.185 against 0.214 mm)."""
-    original, traces, metrics = BaseParameterEstimate.model, {}, {}
+    traces: dict = {}
+    metrics = {}
     for window in (0.0, 1.0):
         trace = traces[window] = []
-
-        def model(self, ls, w2, w5, trace=trace):
-            trace.append(list(self.beta))
-            return original(self, ls, w2, w5)
-        monkeypatch.setattr(BaseParameterEstimate, "model", model)
-        metrics[window] = _run("fsmc", LINKS_AT_10_MS, model_metric_window_s=window, **LATER_OFF)
+        metrics[window] = _run("fsmc", LINKS_AT_10_MS, _beta_trace(trace), model_metric_window_s=window, **LATER_OFF)
     plant = load_scenario(LINKS_AT_10_MS).plant
     truth = base_parameters(ROBOT.params.scaled(plant.mass_scale, plant.inertia_scale, plant.payload_kg))[:5]
     sigma = np.sqrt(BaseParameterEstimate(ROBOT, 10.0, 0.3, SHIPPED.fsmc.payload_max_kg, 0.01, 1.6).scale2)

@@ -510,7 +510,8 @@ class SlidingMode(_SlidingBase):
         k, phi = self.k, self.phi
         switch2, switch5 = -k * tanh(out.s2 / phi), -k * tanh(out.s5 / phi)
         if self.model_mass is not None:
-            switch2, switch5 = self._mass_scaled(switch2, switch5, *self.model_mass())
+            n11, n12, n22 = self.model_mass()   # (a cpdef call takes no *args)
+            switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5
         out.tau2 = self.commanded2 = out.tau_hat2 + switch2

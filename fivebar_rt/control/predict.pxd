@@ -1,0 +1,13 @@
+# C types of predict.py for its C extension (fivebar_rt/native.py).
+from .base cimport JointReference, JointState
+
+cpdef tuple ahead(double dt, JointState state, JointReference ref, double flight2, double flight5, double m11,
+                  double m12, double m22, double h2, double h5)
+
+cdef class HoldAcceleration:
+    cdef public object last2, last5
+    cpdef tuple at(self, double a2, double a5)
+
+cdef class HoldModel:
+    cdef public object last
+    cpdef tuple at(self, double m11, double m12, double m22, double h2, double h5, bint valid)

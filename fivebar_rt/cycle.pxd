@@ -1,0 +1,19 @@
+# C types of cycle.py for its C extension (fivebar_rt/native.py). The bound methods compute() calls stay
+# Python objects (the pure source caches them); what they return is typed where it is read.
+cimport cython
+
+from .control.base cimport ControlOutput, JointReference, JointState
+
+cdef class ControlStep:
+    cdef public object robot, controller, _trajectory, _reference, assembly, _preview, nonfinite_reference
+    cdef public object observer2, observer5, _observe2, _observe5, _links, _law, _applied
+    cdef public double torque_limit_nm, dt, last_a2, last_a5, x, y
+    cdef public JointState state
+    cdef public JointReference ref, next_ref, after_ref
+    cdef public ControlOutput out
+    cdef public bint _hold_mean, finite
+    cdef public int saturated
+    @cython.locals(ref=JointReference, one=JointReference, two=JointReference, state=JointState, out=ControlOutput,
+                   dt=double, a2=double, a5=double, last2=double, last5=double, limit=double, tau2=double,
+                   tau5=double, saturated=int)
+    cpdef ControlOutput compute(self, double t, double th2, double th5)

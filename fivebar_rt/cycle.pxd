@@ -1,12 +1,15 @@
-# C types of cycle.py for its C extension (fivebar_rt/native.py). The bound methods compute() calls stay
-# Python objects (the pure source caches them); what they return is typed where it is read.
+# C types of cycle.py for its C extension (fivebar_rt/native.py). The reference and the law are any object with
+# their methods (a test wraps them): Python calls, bound once; what they return is typed where it is read.
 cimport cython
 
 from .control.base cimport ControlOutput, JointReference, JointState
+from .control.estimator cimport VelocityObserver
+from .model.kinematics cimport AssemblyTracker
 
 cdef class ControlStep:
-    cdef public object robot, controller, _trajectory, _reference, assembly, _preview, nonfinite_reference
-    cdef public object observer2, observer5, _observe2, _observe5, _links, _law, _applied
+    cdef public object robot, controller, _trajectory, _reference, _preview, nonfinite_reference, _law, _applied
+    cdef public VelocityObserver observer2, observer5
+    cdef public AssemblyTracker assembly
     cdef public double torque_limit_nm, dt, last_a2, last_a5, x, y
     cdef public JointState state
     cdef public JointReference ref, next_ref, after_ref

@@ -3,8 +3,9 @@
 Shared by the daemon's loop, the offline simulation and `replay --rerun`, so
 all three compute the same torque from the same measured angles. Everything
 per cycle is preallocated here; `compute` allocates nothing it can reuse, and
-binds the methods it calls once (a bound-method lookup per call is a tenth of
-a microsecond each, in a step of a few).
+binds the reference's and the law's methods once (a bound-method lookup per call
+is a tenth of a microsecond each, in a step of a few); the observers and the link
+state, one type each, are C calls when compiled (cycle.pxd).
 
 A NaN or infinite angle, reference value or torque is never clamped into a
 torque: `compute` then sets `finite` False, and the daemon's guard turns it
@@ -49,8 +50,6 @@ class ControlStep:
         self.x = self.y = 0.0
         self.saturated = 0
         self.finite = True     # False: this cycle's inputs or torque held a NaN or ±inf (no torque to send)
-        self._observe2, self._observe5 = self.observer2.update, self.observer5.update
-        self._links = self.assembly.update
         self._law, self._applied = controller.update, controller.torque_applied
 
     @property
@@ -97,9 +96,9 @@ class ControlStep:
             self.last_a2, self.last_a5 = a2, a5
             if last2 == last2:   # not NaN: a sample before this one
                 a2, a5 = 0.5 * (a2 + last2), 0.5 * (a5 + last5)
-        state.w2 = self._observe2(th2, a2)
-        state.w5 = self._observe5(th5, a5)
-        links = state.links = self._links(th2, th5)
+        state.w2 = self.observer2.update(th2, a2)
+        state.w5 = self.observer5.update(th5, a5)
+        links = state.links = self.assembly.update(th2, th5)
         self.x, self.y = links.px, links.py
         out = self._law(state, ref, self.out)
         limit, saturated = self.torque_limit_nm, 0

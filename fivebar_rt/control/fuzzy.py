@@ -310,6 +310,10 @@ class FuzzySurface:
         return self._max_error
 
     def __call__(self, s: float, sdot: float) -> float:
+        """`infer` (the laws call that: compiled, a C call)."""
+        return self.infer(s, sdot)
+
+    def infer(self, s: float, sdot: float) -> float:
         """T_f(s, ṡ), inputs clipped to [-1, 1]."""
         nodes, below, upper, bins = self._nodes, self._cell_below, self._upper, self._bins_per_unit
         s = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
@@ -341,8 +345,6 @@ class FuzzySurface:
         return (w_a * moment[k_a] + w_b * moment[k_b] + w_c * moment[k_c]) / (
             w_a * area[k_a] + w_b * area[k_b] + w_c * area[k_c]
         )
-
-    infer = __call__
 
     def _measure_error(self) -> float:
         nodes = np.asarray(self._nodes)

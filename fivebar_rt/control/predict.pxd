@@ -1,4 +1,5 @@
 # C types of predict.py for its C extension (fivebar_rt/native.py).
+from ..model.dynamics cimport accelerations
 from .base cimport JointReference, JointState
 
 cpdef tuple ahead(double dt, JointState state, JointReference ref, double flight2, double flight5, double m11,

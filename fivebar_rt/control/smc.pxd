@@ -1,9 +1,12 @@
 # C types of smc.py for its C extension (fivebar_rt/native.py). Locals unpacked from tuples are named: a
 # value from a tuple is an object to Cython, and so is all arithmetic on it unless it is declared a double.
 cimport cython
+cimport libc.math as libm
 
 from .adapt cimport ApproachFit, BaseParameterEstimate
 from .base cimport ControlOutput, JointReference, JointState
+from .fuzzy cimport FuzzySurface
+from ..model.kinematics cimport link_state
 from .predict cimport HoldAcceleration, HoldModel, ahead
 
 cpdef double _mean_tanh(double start, double end, double eps)
@@ -47,7 +50,7 @@ cdef class SlidingMode(_SlidingBase):
 
 cdef class FuzzySlidingMode(_SlidingBase):
     cdef public double kf, s_range, sdot_range, sdot_per_inertia
-    cdef public object fuzzy, _fuzzy
+    cdef public FuzzySurface fuzzy
     @cython.locals(kf=double, s_range=double, sdot_range=double, per=double, m11=double, m22=double,
-                   n11=double, n12=double, n22=double, switch2=double, switch5=double)
+                   n11=double, n12=double, n22=double, switch2=double, switch5=double, fuzzy=FuzzySurface)
     cpdef ControlOutput update(self, JointState state, JointReference ref, ControlOutput out)

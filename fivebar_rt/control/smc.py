@@ -20,8 +20,8 @@ braking curve on the approach surface, and the Coulomb friction's mean over the 
 from __future__ import annotations
 
 import math
+import math as libm  # the cycle's tanh, sqrt, exp and log1p: C's own when compiled (smc.pxd)
 from dataclasses import dataclass
-from math import exp, log1p, sqrt, tanh
 
 from ..config import Range, checked, required
 from ..model import FiveBar
@@ -165,10 +165,10 @@ def _mean_tanh(start: float, end: float, eps: float) -> float:
     """The mean of tanh(w/eps) as w runs linearly from start to end: eps·Δ ln cosh(w/eps) / Δw."""
     span = end - start
     if -1e-3 * eps < span < 1e-3 * eps:   # (the difference would cancel; the midpoint is within span²)
-        return tanh(0.5 * (start + end) / eps)
+        return libm.tanh(0.5 * (start + end) / eps)
     a, b = abs(start / eps), abs(end / eps)
     # ln cosh x = |x| + ln(1 + e^(−2|x|)) − ln 2, which does not overflow
-    return eps * (b + log1p(exp(-2.0 * b)) - a - log1p(exp(-2.0 * a))) / span
+    return eps * (b + libm.log1p(libm.exp(-2.0 * b)) - a - libm.log1p(libm.exp(-2.0 * a))) / span
 
 
 def _low_pass_alpha(cutoff_hz: float, dt: float) -> float:
@@ -344,7 +344,7 @@ class _SlidingBase:
         if speed:
             # s = ė + v·tanh(λe/v): the paper's surface near e = 0, an approach at speed v far off.
             gain = self.approach_gain
-            z2, z5 = tanh(gain * e2), tanh(gain * e5)
+            z2, z5 = libm.tanh(gain * e2), libm.tanh(gain * e5)
             g2, g5 = speed * z2, speed * z5   # the closing speed the surface asks for (lam2, lam5: its slope in e)
             lam2, lam5 = lam * (1.0 - z2 * z2), lam * (1.0 - z5 * z5)
             two_a = self.brake_2a
@@ -354,10 +354,10 @@ class _SlidingBase:
                 # root on the path.
                 d2, d5 = (two_a * e2 if e2 > 0.0 else -two_a * e2), (two_a * e5 if e5 > 0.0 else -two_a * e5)
                 if d2 < g2 * g2:
-                    root = sqrt(d2)
+                    root = libm.sqrt(d2)
                     g2, lam2 = (root if e2 > 0.0 else -root), 0.5 * two_a / root
                 if d5 < g5 * g5:
-                    root = sqrt(d5)
+                    root = libm.sqrt(d5)
                     g5, lam5 = (root if e5 > 0.0 else -root), 0.5 * two_a / root
             s2, s5 = ed2 + g2, ed5 + g5
         else:
@@ -434,7 +434,7 @@ class _SlidingBase:
                     r2 = _mean_tanh(start2, end2, FRICTION_SMOOTHING_RADPS)
                     r5 = _mean_tanh(start5, end5, FRICTION_SMOOTHING_RADPS)
                 else:
-                    r2, r5 = tanh(w2 / FRICTION_SMOOTHING_RADPS), tanh(w5 / FRICTION_SMOOTHING_RADPS)
+                    r2, r5 = libm.tanh(w2 / FRICTION_SMOOTHING_RADPS), libm.tanh(w5 / FRICTION_SMOOTHING_RADPS)
                 c2, c5 = self.coulomb2, self.coulomb5
                 # (with an approach fit, only within the learning band: the fit's friction is nearer than what
                 # the end of an approach teaches, which took 0.04 N·m to 0.7)
@@ -452,8 +452,8 @@ class _SlidingBase:
                 p2 += fv2 * w2 + fc2 * _mean_tanh(start2, end2, eps)
                 p5 += fv5 * w5 + fc5 * _mean_tanh(start5, end5, eps)
             else:
-                p2 += fv2 * w2 + fc2 * tanh(w2 / eps)
-                p5 += fv5 * w5 + fc5 * tanh(w5 / eps)
+                p2 += fv2 * w2 + fc2 * libm.tanh(w2 / eps)
+                p5 += fv5 * w5 + fc5 * libm.tanh(w5 / eps)
         if self.dob_alpha:
             if self.prev_w2 is not None:
                 # What neither the model nor the estimates explain.
@@ -490,7 +490,7 @@ class _SlidingBase:
         det = n11 * n22 - n12 * n12
         half_b = 0.5 * (m11 * n22 + m22 * n11 - 2.0 * m12 * n12)
         disc = half_b * half_b - det * (m11 * m22 - m12 * m12)
-        low = (half_b - sqrt(disc if disc > 0.0 else 0.0)) / det
+        low = (half_b - libm.sqrt(disc if disc > 0.0 else 0.0)) / det
         return (switch2 * low, switch5 * low) if low > 1.0 else (switch2, switch5)
 
 
@@ -508,7 +508,7 @@ class SlidingMode(_SlidingBase):
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
-        switch2, switch5 = -k * tanh(out.s2 / phi), -k * tanh(out.s5 / phi)
+        switch2, switch5 = -k * libm.tanh(out.s2 / phi), -k * libm.tanh(out.s5 / phi)
         if self.model_mass is not None:
             n11, n12, n22 = self.model_mass()   # (a cpdef call takes no *args)
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
@@ -530,7 +530,6 @@ class FuzzySlidingMode(_SlidingBase):
         # ṡ/Ṡ with Ṡ = c·k_f/M_ii: ṡ·M_ii/(c·k_f); above SDOT_KNEE_S, Ṡ grows with dt² (docs/fuzzy.md)
         scale = gains.sdot_rate_scale * max(1.0, dt / SDOT_KNEE_S) ** 2
         self.sdot_per_inertia = 1.0 / (scale * gains.kf_nm) if scale else 0.0
-        self._fuzzy = self.fuzzy.infer   # a bound method: calling the instance goes through its __call__ slot, slower
 
     def slope_nm_per_radps(self) -> float:
         x = 0.05
@@ -538,7 +537,7 @@ class FuzzySlidingMode(_SlidingBase):
 
     def update(self, state: JointState, ref: JointReference, out: ControlOutput) -> ControlOutput:
         self._surface(state, ref, out)
-        kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self._fuzzy
+        kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self.fuzzy
         per = self.sdot_per_inertia
         m11, m22 = self.m11, self.m22
         model_mass = self.model_mass
@@ -546,11 +545,11 @@ class FuzzySlidingMode(_SlidingBase):
             n11, n12, n22 = model_mass()
             m11, m22 = n11, n22
         if per:
-            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 * m11 * per)
-            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 * m22 * per)
+            switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 * m11 * per)
+            switch5 = kf * fuzzy.infer(out.s5 / s_range, out.sdot5 * m22 * per)
         else:
-            switch2 = kf * fuzzy(out.s2 / s_range, out.sdot2 / sdot_range)
-            switch5 = kf * fuzzy(out.s5 / s_range, out.sdot5 / sdot_range)
+            switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 / sdot_range)
+            switch5 = kf * fuzzy.infer(out.s5 / s_range, out.sdot5 / sdot_range)
         if model_mass is not None:
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5

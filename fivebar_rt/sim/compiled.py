@@ -11,6 +11,10 @@ The compiled entry point takes its parameters packed in one float array:
 numba's dispatcher types floats and arrays in C but NamedTuples in Python,
 which would cost more than the whole step.
 
+numba compiles Python source, and `model.kinematics` and `model.dynamics` may run as C extensions
+(fivebar_rt/native.py): so the functions compiled here are those of their `.py` files, executed afresh
+for numba (`_source_copy`), with the package's own NamedTuple and exception classes.
+
 `cache=True` keeps the machine code between runs, but numba checks only the
 file holding the entry point (a hash of its content), not the files of the
 functions it calls; so the entry point's name carries a digest of the model
@@ -19,6 +23,8 @@ sources, and an edit there compiles afresh instead of loading stale physics.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import sys
 from pathlib import Path
 
 import numba
@@ -26,8 +32,33 @@ import numpy as np
 from numba import types
 from numba.extending import overload, register_jitable
 
-from ..model import FiveBar, dynamics, kinematics
-from . import integrator
+from .. import native
+from ..model import FiveBar
+from ..model import dynamics as package_dynamics
+from ..model import kinematics as package_kinematics
+from . import integrator as package_integrator
+
+
+def _source_copy(module, **names):
+    """`module` executed again from its `.py` under a private name, `names` (the package's objects) in place of
+    its own: numba compiles from source, and the package's module may be its C extension."""
+    name = module.__name__
+    path = native.source_path(name) if name in native.COMPILED else Path(module.__file__)
+    spec = importlib.util.spec_from_file_location(f"{name}_for_numba", path)
+    copy = importlib.util.module_from_spec(spec)
+    copy.__package__ = module.__package__
+    sys.modules[spec.name] = copy   # where numba's cache finds the globals of what it compiled
+    spec.loader.exec_module(copy)
+    for key, value in names.items():
+        setattr(copy, key, value)
+    return copy
+
+
+kinematics = _source_copy(package_kinematics, **{n: getattr(package_kinematics, n)
+                                                 for n in ("Geometry", "LinkState", "KinematicsError")})
+dynamics = _source_copy(package_dynamics, Inertia=package_dynamics.Inertia)
+integrator = _source_copy(package_integrator, kinematics=kinematics, dynamics=dynamics,
+                          Forces=package_integrator.Forces)
 
 
 @overload(tuple.__new__)
@@ -67,7 +98,7 @@ def _rk4_packed(p, q2, q5, v2, v5, time, t2, t5):
 
 
 def _model_digest() -> str:
-    sources = (kinematics.__file__, dynamics.__file__, integrator.__file__, __file__)
+    sources = (kinematics.__spec__.origin, dynamics.__spec__.origin, integrator.__spec__.origin, __file__)
     return hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()[:16]
 
 

@@ -8,5 +8,5 @@ cdef class SampledTrajectory:
     cdef public double dt, off_grid
     cdef public int ramp_cycles, period_cycles
     cdef public list table
-    @cython.locals(dt=double, ramp=long)
+    @cython.locals(dt=double, k=Py_ssize_t, ramp=Py_ssize_t)
     cpdef JointReference reference(self, double t, JointReference out)

@@ -10,6 +10,10 @@ cdef class BaseParameterEstimate:
                    c4=double, s4=double, c5=double, s5=double, det=double, d32=double, d35=double, d42=double,
                    d45=double, b1=double, b2=double, b3=double, b4=double, b5=double)
     cpdef tuple model(self, ls, double w2, double w5)
+    cpdef tuple model_at(self, ls, double w2, double w5)
+    @cython.locals(b1=double, b2=double, b3=double, b4=double, b5=double, d32=double, d35=double, d42=double,
+                   d45=double, j11=double, j12=double, j21=double, j22=double)
+    cpdef tuple model_mass(self)
     @cython.locals(d32=double, d35=double, d42=double, d45=double, acc3=double, acc4=double, y52=double,
                    y55=double, q1=double, q2=double, q3=double, q4=double, q5=double, b1=double, b2=double,
                    b3=double, b4=double, b5=double, lo1=double, lo2=double, lo3=double, lo4=double, lo5=double,

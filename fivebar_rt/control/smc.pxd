@@ -12,7 +12,7 @@ from .predict cimport HoldAcceleration, HoldModel, ahead
 cpdef double _mean_tanh(double start, double end, double eps)
 
 cdef class _SlidingBase:
-    cdef public object robot, gains, mass_and_bias, friction, model_mass, model_at, planned, applied
+    cdef public object robot, gains, mass_and_bias, friction, planned, applied
     cdef public BaseParameterEstimate estimate
     cdef public ApproachFit fit
     cdef public HoldAcceleration hold
@@ -21,7 +21,7 @@ cdef class _SlidingBase:
     cdef public double payload_inv_norm2, error_band, approach_gain, brake_2a, learn_band, residual_alpha, inv_slope
     cdef public double band
     cdef public bint payload_on_path, adaptive, start_wait, predict, hold_friction, reference_preview, planned_model
-    cdef public bint observer_hold_mean, near_path
+    cdef public bint observer_hold_mean, near_path, mass_scaled
     cdef public int fit_holdoff, stall_cycles, holdoff, clipped, lowest_at
     cdef public object prev_s2, prev_s5, prev_w2, prev_w5
     cdef public double sdot2, sdot5, disturbance2, disturbance5, payload, coulomb2, coulomb5, commanded2, commanded5
@@ -37,7 +37,8 @@ cdef class _SlidingBase:
                    inv=double, a2=double, a5=double, v2=double, v5=double, start2=double, start5=double,
                    end2=double, end5=double, p2=double, p5=double, band=double, y2=double, y5=double, m=double,
                    step=double, c2=double, c5=double, fv2=double, fv5=double, fc2=double, fc5=double, eps=double,
-                   acc2=double, acc5=double, m11=double, m12=double, m22=double, h2=double, h5=double,
+                   acc2=double, acc5=double, plan_w2=double, plan_w5=double, m11=double, m12=double, m22=double,
+                   h2=double, h5=double,
                    one=JointReference, two=JointReference, near=bint, adapt=bint, learn=bint, valid=bint)
     cpdef _surface(self, JointState state, JointReference ref, ControlOutput out)
     @cython.locals(m11=double, m12=double, m22=double, det=double, half_b=double, disc=double, low=double)
@@ -52,5 +53,6 @@ cdef class FuzzySlidingMode(_SlidingBase):
     cdef public double kf, s_range, sdot_range, sdot_per_inertia
     cdef public FuzzySurface fuzzy
     @cython.locals(kf=double, s_range=double, sdot_range=double, per=double, m11=double, m22=double,
-                   n11=double, n12=double, n22=double, switch2=double, switch5=double, fuzzy=FuzzySurface)
+                   n11=double, n12=double, n22=double, switch2=double, switch5=double, fuzzy=FuzzySurface,
+                   mass_scaled=bint)
     cpdef ControlOutput update(self, JointState state, JointReference ref, ControlOutput out)

@@ -204,7 +204,7 @@ class _SlidingBase:
                          if gains.model_adaptation_per_s else None)
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         estimate = self.estimate
-        self.model_mass = estimate.model_mass if gains.mass_scaled_switching and estimate is not None else None
+        self.mass_scaled = gains.mass_scaled_switching and estimate is not None
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
         self.fit = (ApproachFit(estimate, dt, gains.approach_fit_carry)
                     if gains.approach_fit and estimate is not None else None)
@@ -217,7 +217,6 @@ class _SlidingBase:
         self.hold_friction = gains.hold_friction
         self.reference_preview = gains.reference_preview
         self.planned_model = gains.planned_model and self.hold_model is not None and gains.reference_preview
-        self.model_at = estimate.model_at if estimate is not None else robot.mass_and_bias_at
         self.observer_hold_mean = gains.observer_hold_mean
         self.planned: tuple[JointReference, JointReference] | None = None
         self.error_band = self.speed / self.lam if self.speed else math.inf
@@ -477,7 +476,9 @@ class _SlidingBase:
                 links = state.links
                 mid = link_state(self.robot.geometry, 0.5 * (one.th2 + two.th2), 0.5 * (one.th5 + two.th5),
                                  self.robot.assembly, (links.px, links.py))
-                m11, m12, m22, h2, h5 = self.model_at(mid, 0.5 * (one.w2 + two.w2), 0.5 * (one.w5 + two.w5))
+                plan_w2, plan_w5 = 0.5 * (one.w2 + two.w2), 0.5 * (one.w5 + two.w5)
+                m11, m12, m22, h2, h5 = (estimate.model_at(mid, plan_w2, plan_w5) if estimate is not None
+                                         else self.mass_and_bias(mid, plan_w2, plan_w5))
         out.tau_hat2 = m11 * v2 + m12 * v5 + h2 + p2
         out.tau_hat5 = m12 * v2 + m22 * v5 + h5 + p5
         out.s2, out.s5, out.sdot2, out.sdot5 = s2, s5, self.sdot2, self.sdot5
@@ -509,8 +510,8 @@ class SlidingMode(_SlidingBase):
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
         switch2, switch5 = -k * libm.tanh(out.s2 / phi), -k * libm.tanh(out.s5 / phi)
-        if self.model_mass is not None:
-            n11, n12, n22 = self.model_mass()   # (a cpdef call takes no *args)
+        if self.mass_scaled:
+            n11, n12, n22 = self.estimate.model_mass()   # (a cpdef call takes no *args)
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5
@@ -540,9 +541,9 @@ class FuzzySlidingMode(_SlidingBase):
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self.fuzzy
         per = self.sdot_per_inertia
         m11, m22 = self.m11, self.m22
-        model_mass = self.model_mass
-        if model_mass is not None:   # the output then gives s the rate k_f/M_ii of the model's robot, not of M̂
-            n11, n12, n22 = model_mass()
+        mass_scaled = self.mass_scaled
+        if mass_scaled:   # the output then gives s the rate k_f/M_ii of the model's robot, not of M̂
+            n11, n12, n22 = self.estimate.model_mass()
             m11, m22 = n11, n22
         if per:
             switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 * m11 * per)
@@ -550,7 +551,7 @@ class FuzzySlidingMode(_SlidingBase):
         else:
             switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 / sdot_range)
             switch5 = kf * fuzzy.infer(out.s5 / s_range, out.sdot5 / sdot_range)
-        if model_mass is not None:
+        if mass_scaled:
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5

@@ -84,6 +84,12 @@ def timed(rows, samples, rounds):
     return {name: (np.median(t) / 1e3, np.percentile(t, 99) / 1e3) for name, t in times.items()}
 
 
+def _calls_as_long(short, long, samples=3000) -> int:
+    """How many calls of `short` take as long as one of `long` (medians of a short warm-up run)."""
+    medians = timed([("short", short), ("long", long)], samples, 3)
+    return max(1, round(medians["long"][0] / medians["short"][0]))
+
+
 def _source_rows(args) -> list[tuple[str, float, float]]:
     """The rows timed by a child process running the control path's Python source."""
     cmd = [sys.executable, __file__, "--json", "--samples", str(args.samples), "--rounds", str(args.rounds)]
@@ -137,6 +143,11 @@ def main(argv=None):
     for name in ("ctc", "smc", "fsmc"):
         rows.append((f"control step, {name} (estimate + reference + law + limits)",
                      replayed_step(robot_config, controllers, scenario, name)))
+    # The host's tail for any work of the FSMC step's length (a VM's timer interrupts and steal hit a longer
+    # call more often): the baseline called as many times as fit in that step, its p99 beside the step's.
+    calls = _calls_as_long(bare_python, rows[-1][1])
+    rows.insert(1, (f"baseline: bare Python ×{calls} (as long as the FSMC step)",
+                    lambda i: [bare_python(i) for _ in range(calls)]))
     results = timed(rows, args.samples, args.rounds)
     rows = [(what, *results[what]) for what, _ in rows]
     if args.json:
@@ -187,7 +198,8 @@ def main(argv=None):
             "The \"part\" rows time the shared pieces of a step alone (the mass matrix and bias with the "
             "lumped constants of `model.dynamics.Inertia`); the rest of a step is the law's own arithmetic "
             "and the calls between. The p99 on this shared VM is dominated by scheduling noise; "
-            "compare it with the baseline's p99 of the same run.",
+            "compare it with the p99 of the baseline as long as the FSMC step, measured in the same rounds: "
+            "what the host does to any work of that length.",
             "",
         ]) + ("\n" + kept if kept else ""))
         print(f"wrote {DOC}")

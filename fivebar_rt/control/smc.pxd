@@ -42,7 +42,7 @@ cdef class _SlidingBase:
                    one=JointReference, two=JointReference, near=bint, adapt=bint, learn=bint, valid=bint)
     cpdef _surface(self, JointState state, JointReference ref, ControlOutput out)
     @cython.locals(m11=double, m12=double, m22=double, det=double, half_b=double, disc=double, low=double)
-    cpdef tuple _mass_scaled(self, double switch2, double switch5, double n11, double n12, double n22)
+    cpdef (double, double) _mass_scaled(self, double switch2, double switch5, double n11, double n12, double n22)
 
 cdef class SlidingMode(_SlidingBase):
     cdef public double k, phi

@@ -5,6 +5,7 @@ The extensions are optional: without a C compiler the build goes on, and the pac
 A build that made every extension records its sources' digest (native.MANIFEST) beside them."""
 import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -18,7 +19,12 @@ _spec.loader.exec_module(native)
 
 
 class BuildNative(build_ext):
-    """build_ext that writes the manifest when every extension was built, and says so when not."""
+    """build_ext on every core, that writes the manifest when every extension was built, and says so when not."""
+
+    def finalize_options(self):
+        super().finalize_options()
+        if not self.parallel:
+            self.parallel = os.cpu_count() or 1
 
     def run(self):
         super().run()

@@ -26,9 +26,10 @@ import warnings
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
-COMPILED = ("fivebar_rt.model.kinematics", "fivebar_rt.model.dynamics", "fivebar_rt.control.base", "fivebar_rt.control.estimator", "fivebar_rt.control.predict",
-            "fivebar_rt.control.adapt", "fivebar_rt.control.fuzzy", "fivebar_rt.control.smc",
-            "fivebar_rt.control.ctc", "fivebar_rt.trajectory", "fivebar_rt.cycle")
+COMPILED = ("fivebar_rt.model.kinematics", "fivebar_rt.model.dynamics", "fivebar_rt.control.base",
+            "fivebar_rt.control.estimator", "fivebar_rt.control.predict", "fivebar_rt.control.adapt",
+            "fivebar_rt.control.fuzzy", "fivebar_rt.control.smc", "fivebar_rt.control.ctc", "fivebar_rt.trajectory",
+            "fivebar_rt.cycle", "fivebar_rt.simulate")
 MANIFEST = "native.json"
 PURE_ENV = "FIVEBAR_PURE_PYTHON"
 

@@ -77,7 +77,7 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     rows: list[tuple] = []   # one tuple per cycle in RECORDED's order: half the cost of a store per column
     record = rows.append
     state, ref = step.state, step.ref
-    compute, advance = step.compute, plant.step_and_read
+    advance = plant.step_and_read
     th2, th5 = plant.encoder_angles()
     applied2 = applied5 = 0.0
     report_every = max(1, cycles // 20)
@@ -86,7 +86,7 @@ def simulate(robot_config: RobotConfig, controllers: ControllersConfig, scenario
     try:
         for k in range(cycles):
             t = k * dt
-            out = compute(t, th2, th5)
+            out = step.compute(t, th2, th5)   # (compiled, a C call: simulate.pxd)
             if not step.finite:                      # where the daemon's guard stops (BAD_TORQUE, ...)
                 raise SimulationDiverged(f"scenario {scenario.name} with {controller_name}: NaN or infinite "
                                          f"angle, reference or torque at t = {t:.3f} s (T2 = {out.tau2}, "

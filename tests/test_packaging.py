@@ -3,6 +3,7 @@ sdist, as a release is made) or a plain `pip install .`, each in a fresh venv, r
 not the checkout with no --config: the shipped config and drive profile must come from the installed
 package. Slow (a build and two installs), and run by CI like every other test."""
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -38,6 +39,9 @@ def _check_installed(bindir: Path, workdir: Path) -> None:
     where = _run([bindir / "python", "-c", "import fivebar_rt.config as c; print(c.__file__); print(c.CONFIG_DIR)"],
                  workdir).stdout.split()
     assert all(Path(p).is_relative_to(bindir.parent) for p in where), where   # not the checkout
+    if shutil.which("cc") or shutil.which("gcc"):   # the install built the control path's C extensions, and uses them
+        native = _run([bindir / "python", "-c", "import fivebar_rt.native as n; print(n.status())"], workdir)
+        assert native.stdout.strip() == "compiled (Cython)" and native.stderr == "", native
     run = subprocess.run([str(bindir / "fivebar-rt"), "run", "--sim", "--duration", "2", "--socket",
                           str(workdir / "control.sock")], cwd=workdir, env=_env(), capture_output=True, text=True,
                          timeout=120)

@@ -46,7 +46,8 @@ cdef class _SlidingBase:
 
 cdef class SlidingMode(_SlidingBase):
     cdef public double k, phi
-    @cython.locals(k=double, phi=double, switch2=double, switch5=double, n11=double, n12=double, n22=double)
+    @cython.locals(k=double, phi=double, switch2=double, switch5=double, n11=double, n12=double, n22=double,
+                   estimate=BaseParameterEstimate)
     cpdef ControlOutput update(self, JointState state, JointReference ref, ControlOutput out)
 
 cdef class FuzzySlidingMode(_SlidingBase):
@@ -54,5 +55,5 @@ cdef class FuzzySlidingMode(_SlidingBase):
     cdef public FuzzySurface fuzzy
     @cython.locals(kf=double, s_range=double, sdot_range=double, per=double, m11=double, m22=double,
                    n11=double, n12=double, n22=double, switch2=double, switch5=double, fuzzy=FuzzySurface,
-                   mass_scaled=bint)
+                   mass_scaled=bint, estimate=BaseParameterEstimate)
     cpdef ControlOutput update(self, JointState state, JointReference ref, ControlOutput out)

@@ -510,8 +510,9 @@ class SlidingMode(_SlidingBase):
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
         switch2, switch5 = -k * libm.tanh(out.s2 / phi), -k * libm.tanh(out.s5 / phi)
-        if self.mass_scaled:
-            n11, n12, n22 = self.estimate.model_mass()   # (a cpdef call takes no *args)
+        estimate = self.estimate
+        if self.mass_scaled and estimate is not None:
+            n11, n12, n22 = estimate.model_mass()   # (a cpdef call takes no *args)
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5
@@ -541,9 +542,11 @@ class FuzzySlidingMode(_SlidingBase):
         kf, s_range, sdot_range, fuzzy = self.kf, self.s_range, self.sdot_range, self.fuzzy
         per = self.sdot_per_inertia
         m11, m22 = self.m11, self.m22
-        mass_scaled = self.mass_scaled
-        if mass_scaled:   # the output then gives s the rate k_f/M_ii of the model's robot, not of M̂
-            n11, n12, n22 = self.estimate.model_mass()
+        # mass-scaled: the output gives s the rate k_f/M_ii of the model's robot, not of M̂
+        estimate, mass_scaled = self.estimate, False
+        if self.mass_scaled and estimate is not None:
+            mass_scaled = True
+            n11, n12, n22 = estimate.model_mass()
             m11, m22 = n11, n22
         if per:
             switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 * m11 * per)

@@ -45,6 +45,8 @@ def _source_copy(module, **names):
     name = module.__name__
     path = native.source_path(name) if name in native.COMPILED else Path(module.__file__)
     spec = importlib.util.spec_from_file_location(f"{name}_for_numba", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path} for numba")
     copy = importlib.util.module_from_spec(spec)
     copy.__package__ = module.__package__
     sys.modules[spec.name] = copy   # where numba's cache finds the globals of what it compiled
@@ -79,7 +81,7 @@ for _fn in (kinematics.link_state,
     register_jitable(_fn)
 
 
-def pack(robot: FiveBar, forces: integrator.Forces, h: float, substeps: int, counts_per_rad: float) -> np.ndarray:
+def pack(robot: FiveBar, forces: package_integrator.Forces, h: float, substeps: int, counts_per_rad: float) -> np.ndarray:
     """The float array `rk4_packed` reads: geometry, inertia, forces in field order, then the
     assembly mode, the RK4 step h (s), the sub-steps per call and the encoder's counts per radian."""
     return np.array([*robot.geometry, *robot.inertia, *forces, robot.assembly, h, substeps, counts_per_rad],

@@ -178,20 +178,23 @@ def main(argv=None):
             f"    .venv/bin/python benchmarks/bench_control.py --samples {args.samples} --rounds {args.rounds}"
             + (f" --cpu {args.cpu}" if args.cpu is not None else ""),
             "",
-            f"The control path ran {form} (fivebar_rt/native.py)"
+            f"The control path ran {form}, as fivebar_rt/native.py chose"
             + ("; the rows marked \"Python source\" ran its source in a child process after the others, each "
                "against its own process's baseline." if source else ".") + " "
             f"{args.samples} calls per row in {args.rounds} rounds over all rows (a burst of other work hits "
             "every row alike), gc disabled during timing, median and p99 per call. Each control step row "
             "replays, cycle by cycle, the measured angles of a closed-loop simulation of its own law on "
             "fig4-circle-mismatch (on the path, the estimates learning: the loop's common case). The baselines "
-            "(first two rows) are measured in the same run: a bare Python function of 60 float multiply-adds "
-            "(how fast this interpreter is right now), and one numpy 2×2 solve (a numpy version of the law "
-            "would pay at least two of those per cycle: docs/architecture.md §5).",
+            "(first three rows) are measured in the same run: a bare Python function of 60 float multiply-adds "
+            "(how fast this interpreter is right now), the same called as often as fits in one FSMC step, and "
+            "one numpy 2×2 solve (a numpy version of the law would pay at least two of those per cycle: "
+            "docs/architecture.md §5).",
             "",
             text,
             "",
-            "Targets (issue 2): control step p99 ≤ 20 µs, fuzzy inference p99 ≤ 3 µs. The control step "
+            "Targets (issue 2): control step p99 ≤ 20 µs, fuzzy inference p99 ≤ 3 µs; issue 12: the FSMC "
+            "step's median ≤ 1.3× that of the code before its add-ons (a5b7e86: docs/control-rates.md, "
+            "\"The control path compiled\"). The control step "
             "includes the joint reference (tabulated before the loop for a repeating path: "
             "`trajectory.SampledTrajectory`), both speed observers, the link state (passive angles, "
             "computed once and shared by the law, the logger and the guard), the law and the torque limits. "

@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 from importlib.machinery import EXTENSION_SUFFIXES
 from pathlib import Path
 
@@ -58,6 +59,8 @@ def _runs(pure: bool, cwd: Path) -> list[str]:
 def test_where_a_c_compiler_is_the_control_path_runs_compiled():
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler: the package runs from source")
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").is_file():
+        pytest.skip("no Python headers (python3-dev): the package runs from source")
     assert BUILT, native.WHY_NOT
     from fivebar_rt.control import smc
     assert any(smc.__file__.endswith(suffix) for suffix in EXTENSION_SUFFIXES), smc.__file__

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import venv
 from pathlib import Path
 
@@ -39,7 +40,8 @@ def _check_installed(bindir: Path, workdir: Path) -> None:
     where = _run([bindir / "python", "-c", "import fivebar_rt.config as c; print(c.__file__); print(c.CONFIG_DIR)"],
                  workdir).stdout.split()
     assert all(Path(p).is_relative_to(bindir.parent) for p in where), where   # not the checkout
-    if shutil.which("cc") or shutil.which("gcc"):   # the install built the control path's C extensions, and uses them
+    headers = (Path(sysconfig.get_paths()["include"]) / "Python.h").is_file()
+    if headers and (shutil.which("cc") or shutil.which("gcc")):   # the install built the C extensions, and uses them
         native = _run([bindir / "python", "-c", "import fivebar_rt.native as n; print(n.status())"], workdir)
         assert native.stdout.strip() == "compiled (Cython)" and native.stderr == "", native
     run = subprocess.run([str(bindir / "fivebar-rt"), "run", "--sim", "--duration", "2", "--socket",

@@ -51,9 +51,13 @@ def _extension_built(module: str, package_dir: Path = PACKAGE_DIR) -> bool:
     return any(stem.with_name(stem.name + suffix).is_file() for suffix in importlib.machinery.EXTENSION_SUFFIXES)
 
 
+def _source_asked(environ) -> bool:
+    return environ.get(PURE_ENV, "") not in ("", "0")
+
+
 def choose(package_dir: Path = PACKAGE_DIR, environ=os.environ) -> tuple[bool, str]:
     """(the extensions are used, why not when they are not)."""
-    if environ.get(PURE_ENV, "") not in ("", "0"):
+    if _source_asked(environ):
         return False, f"{PURE_ENV} is set"
     if not all(_extension_built(m, package_dir) for m in COMPILED):
         return False, "no C extension built (no C compiler at install, or a source checkout)"
@@ -82,7 +86,7 @@ def install() -> None:
     """Run COMPILED from source unless the extensions are used (called once, by fivebar_rt/__init__.py)."""
     if USED or any(isinstance(f, _SourceFinder) for f in sys.meta_path):
         return
-    if any(_extension_built(m) for m in COMPILED) and os.environ.get(PURE_ENV, "") in ("", "0"):
+    if any(_extension_built(m) for m in COMPILED) and not _source_asked(os.environ):
         warnings.warn(f"fivebar_rt: running the control path from its Python source: {WHY_NOT}",
                       RuntimeWarning, stacklevel=2)
     sys.meta_path.insert(0, _SourceFinder())

@@ -13,7 +13,7 @@ cpdef double _mean_tanh(double start, double end, double eps)
 
 cdef class _SlidingBase:
     cdef public object robot, gains, mass_and_bias, friction, planned, applied
-    cdef public BaseParameterEstimate estimate
+    cdef public BaseParameterEstimate estimate, mass_estimate
     cdef public ApproachFit fit
     cdef public HoldAcceleration hold
     cdef public HoldModel hold_model
@@ -21,7 +21,7 @@ cdef class _SlidingBase:
     cdef public double payload_inv_norm2, error_band, approach_gain, brake_2a, learn_band, residual_alpha, inv_slope
     cdef public double band
     cdef public bint payload_on_path, adaptive, start_wait, predict, hold_friction, reference_preview, planned_model
-    cdef public bint observer_hold_mean, near_path, mass_scaled
+    cdef public bint observer_hold_mean, near_path
     cdef public int fit_holdoff, stall_cycles, holdoff, clipped, lowest_at
     cdef public object prev_s2, prev_s5, prev_w2, prev_w5
     cdef public double sdot2, sdot5, disturbance2, disturbance5, payload, coulomb2, coulomb5, commanded2, commanded5
@@ -55,5 +55,5 @@ cdef class FuzzySlidingMode(_SlidingBase):
     cdef public FuzzySurface fuzzy
     @cython.locals(kf=double, s_range=double, sdot_range=double, per=double, m11=double, m22=double,
                    n11=double, n12=double, n22=double, switch2=double, switch5=double, fuzzy=FuzzySurface,
-                   mass_scaled=bint, estimate=BaseParameterEstimate)
+                   estimate=BaseParameterEstimate)
     cpdef ControlOutput update(self, JointState state, JointReference ref, ControlOutput out)

@@ -204,7 +204,8 @@ class _SlidingBase:
                          if gains.model_adaptation_per_s else None)
         self.adaptive = bool(self.gamma or self.gamma_f or self.estimate)
         estimate = self.estimate
-        self.mass_scaled = gains.mass_scaled_switching and estimate is not None
+        # (mass_scaled_switching) the estimate whose M̂ scales the switching torque; None: not scaled
+        self.mass_estimate = estimate if gains.mass_scaled_switching else None
         self.fit_holdoff = int(round(FIT_HOLDOFF_S / dt))
         self.fit = (ApproachFit(estimate, dt, gains.approach_fit_carry)
                     if gains.approach_fit and estimate is not None else None)
@@ -510,8 +511,8 @@ class SlidingMode(_SlidingBase):
         self._surface(state, ref, out)
         k, phi = self.k, self.phi
         switch2, switch5 = -k * libm.tanh(out.s2 / phi), -k * libm.tanh(out.s5 / phi)
-        estimate = self.estimate
-        if self.mass_scaled and estimate is not None:
+        estimate = self.mass_estimate
+        if estimate is not None:
             n11, n12, n22 = estimate.model_mass()   # (a cpdef call takes no *args)
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
@@ -543,9 +544,8 @@ class FuzzySlidingMode(_SlidingBase):
         per = self.sdot_per_inertia
         m11, m22 = self.m11, self.m22
         # mass-scaled: the output gives s the rate k_f/M_ii of the model's robot, not of M̂
-        estimate, mass_scaled = self.estimate, False
-        if self.mass_scaled and estimate is not None:
-            mass_scaled = True
+        estimate = self.mass_estimate
+        if estimate is not None:
             n11, n12, n22 = estimate.model_mass()
             m11, m22 = n11, n22
         if per:
@@ -554,7 +554,7 @@ class FuzzySlidingMode(_SlidingBase):
         else:
             switch2 = kf * fuzzy.infer(out.s2 / s_range, out.sdot2 / sdot_range)
             switch5 = kf * fuzzy.infer(out.s5 / s_range, out.sdot5 / sdot_range)
-        if mass_scaled:
+        if estimate is not None:
             switch2, switch5 = self._mass_scaled(switch2, switch5, n11, n12, n22)
         out.switch2, out.switch5 = switch2, switch5
         self.switch2, self.switch5 = switch2, switch5

@@ -48,7 +48,6 @@ def _source_copy(module, **names):
     if spec is None or spec.loader is None:
         raise ImportError(f"cannot load {path} for numba")
     copy = importlib.util.module_from_spec(spec)
-    copy.__package__ = module.__package__
     sys.modules[spec.name] = copy   # where numba's cache finds the globals of what it compiled
     spec.loader.exec_module(copy)
     for key, value in names.items():

@@ -11,7 +11,8 @@ range (defaults in RANGES, or --gain KEY=LOW:HIGH), all of them over every case 
 as independent tasks through fivebar_rt/sweep.py: local processes or --scheduler). The best candidate is taken
 if it lowers the cost; otherwise the step halves. It stops when --budget gain sets have been evaluated or the
 step is below --min-step. Values are rounded to 4 significant digits before they run, so the printed set is
-exactly the one measured.
+exactly the one measured. `--grid KEY=V1,V2,...` (repeatable) evaluates every combination of the values
+given instead, in one sweep: a search no local optimum stops.
 
 Cost (lower is better), from issue 12's targets, each figure over all the cases:
 
@@ -19,7 +20,9 @@ Cost (lower is better), from issue 12's targets, each figure over all the cases:
     paper's 13 cm starts, ≤ 2 % clipped after convergence)  +  worst RMS / 0.5 mm  +  worst time to 1 mm / 1 s
     +  worst % clipped after convergence / 2 %
 
-a diverged case counting as RMS 50 mm and 4 s (the run's length). One full poll takes 2 × (gains searched)
+a diverged case counting as RMS 50 mm and 4 s (the run's length). `--objective rms` takes the worst RMS
+alone: over one case, the lowest RMS the law's own gains reach there (a floor no single gain set for a
+matrix goes below on that case; docs/fuzzy.md compares the laws' floors). One full poll takes 2 × (gains searched)
 evaluations: give --budget at least 1 + that. Prints the best gain set as YAML, ready for
 config/controllers.yaml. Held-back cases come from the same ranges: tune on a matrix, then check on others.
 """
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import math
 import sys
 import time
@@ -50,12 +54,18 @@ RANGES = {
 DIVERGED_RMS_MM, DIVERGED_S = 50.0, 4.0
 
 
-def cost(results: list[matrix.CaseResult]) -> tuple[float, int]:
-    """(the cost above, the number of cases missing a per-case target)."""
+OBJECTIVES = ("targets", "rms")
+
+
+def cost(results: list[matrix.CaseResult], objective: str = "targets") -> tuple[float, int]:
+    """(the cost above, or the worst RMS in mm for objective "rms"; the number of cases missing a per-case
+    target)."""
     misses = sum(bool(matrix.per_case_misses(r.scenario, r)) for r in results)
     rms = max(min(r.metrics.converged_rms_mm, DIVERGED_RMS_MM) if r.metrics else DIVERGED_RMS_MM for r in results)
     reach = max(min(r.metrics.time_to_1mm_s, DIVERGED_S) if r.metrics else DIVERGED_S for r in results)
     # over the runs that converge (one that never does is counted by the first two terms already)
+    if objective == "rms":
+        return rms, misses
     clipped = max((r.clipped_after_pct for r in results if r.clipped_after_pct is not None), default=0.0)
     return misses + rms / matrix.RMS_MM + reach / matrix.REACH_S + clipped / matrix.CLIPPED_PCT, misses
 
@@ -90,6 +100,28 @@ def _ranges(controller: str, gains, given: list[str]) -> dict[str, tuple[float, 
     return ranges
 
 
+def _grid(texts: list[str], controllers, controller: str, fixed: dict[str, str]) -> list[dict[str, float]]:
+    """--grid KEY=V1,V2,...: every combination of the values, each value checked as --set checks it."""
+    fields = {f.name for f in dataclasses.fields(getattr(controllers, controller))}
+    axes = {}
+    for text in texts:
+        key, _, values = text.partition("=")
+        if key not in fields:
+            raise ConfigError("--grid", key, f"unknown gain of {controller} (expected one of: {', '.join(sorted(fields))})")
+        try:
+            axes[key] = [_round(float(v)) for v in values.split(",")]
+        except ValueError:
+            raise ConfigError("--grid", key, f"expected KEY=V1,V2,... with numbers, got {values!r}") from None
+        for value in axes[key]:
+            with_overrides(controllers, controller, {**fixed, key: repr(value)}, source="--grid")
+    return [dict(zip(axes, combo)) for combo in itertools.product(*axes.values())]
+
+
+def _axes(points: list[dict[str, float]]) -> dict[str, list[float]]:
+    """The grid's values per gain, in the order given."""
+    return {k: list(dict.fromkeys(p[k] for p in points)) for k in points[0]}
+
+
 def _fixed(pairs: list[str], controller: str) -> dict[str, str]:
     """--set KEY=VALUE or NAME.KEY=VALUE, NAME the searched controller: {KEY: VALUE}."""
     fixed = {}
@@ -101,13 +133,28 @@ def _fixed(pairs: list[str], controller: str) -> dict[str, str]:
     return fixed
 
 
+def _evaluate(pool, names, controller, fixed: dict[str, str], points: list[dict[str, float]], objective: str
+              ) -> list[tuple[float, int, list]]:
+    """(cost, cases missing a target, results) of each gain set, all of them over every case in one sweep."""
+    labels = {f"#{i}": (controller, {**fixed, **{k: repr(v) for k, v in p.items()}}) for i, p in enumerate(points)}
+    done = pool.map(matrix.run_task, matrix.tasks(names, labels), desc=f"{len(points)} gain sets × {len(names)} cases")
+    return [(*cost(rs, objective), rs) for rs in ([r for r in done if r.label == label] for label in labels)]
+
+
+def grid_search(pool, names, controller, fixed: dict[str, str], points: list[dict[str, float]], log=print,
+                objective: str = "targets"):
+    """(best gains, its cost, its results, evaluations) over every point of the grid."""
+    scored = _evaluate(pool, names, controller, fixed, points, objective)
+    i = min(range(len(points)), key=lambda j: scored[j][0])
+    log(f"{len(points)} evaluated: best cost {scored[i][0]:.3f} ({scored[i][1]} miss) with {points[i]}")
+    return points[i], scored[i][0], scored[i][2], len(points)
+
+
 def search(pool, names, controller, base: dict[str, float], fixed: dict[str, str], ranges, budget: int,
-           step: float, min_step: float, log=print):
+           step: float, min_step: float, log=print, objective: str = "targets"):
     """(best gains, its cost, its results, evaluations): the compass search described above."""
     def evaluate(points: list[dict[str, float]]) -> list[tuple[float, int, list]]:
-        labels = {f"#{i}": (controller, {**fixed, **{k: repr(v) for k, v in p.items()}}) for i, p in enumerate(points)}
-        done = pool.map(matrix.run_task, matrix.tasks(names, labels), desc=f"{len(points)} gain sets × {len(names)} cases")
-        return [(*cost(rs), rs) for rs in ([r for r in done if r.label == label] for label in labels)]
+        return _evaluate(pool, names, controller, fixed, points, objective)
 
     current = {k: _round(min(max(v, ranges[k][0]), ranges[k][1])) for k, v in base.items()}
     (best_cost, misses, best_results), = evaluate([current])
@@ -148,9 +195,13 @@ def main(argv=None) -> int:
     parser.add_argument("--gain", action="append", default=[], metavar="KEY=LOW:HIGH",
                         help="search this gain in this range (adds to or replaces the defaults)")
     parser.add_argument("--only", default="", help="search only these comma-separated gains")
+    parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                        help="evaluate every combination of these values instead of the compass search; repeatable")
     parser.add_argument("--set", action="append", default=[], metavar="[NAME.]KEY=VALUE",
                         help="a fixed gain override of the searched controller, e.g. kf_nm=3 or fsmc.kf_nm=3")
-    parser.add_argument("--budget", type=int, default=30, help="gain sets to evaluate, the start included (default 30)")
+    parser.add_argument("--objective", choices=OBJECTIVES, default="targets",
+                        help="what the search lowers: the cost of issue 12's targets (default), or the worst RMS alone")
+    parser.add_argument("--budget", type=int, default=30, help="gain sets the compass search evaluates, the start included (default 30)")
     parser.add_argument("--step", type=float, default=0.4, help="first relative step (default 0.4: ×1.4 and ÷1.4)")
     parser.add_argument("--min-step", type=float, default=0.05, help="stop below this step (default 0.05; > 0, ≤ --step)")
     sweep.add_arguments(parser)
@@ -174,6 +225,10 @@ def run(args) -> int:
     fixed = _fixed(args.set, args.controller)
     gains = getattr(with_overrides(controllers, args.controller, fixed), args.controller) if fixed else \
         getattr(controllers, args.controller)
+    points = _grid(args.grid, controllers, args.controller, fixed) if args.grid else None
+    if points is not None and (args.gain or args.only):
+        raise ConfigError("--grid", "", f"names the values it evaluates: {'--gain' if args.gain else '--only'} goes "
+                          "with the compass search, not with it")
     ranges = _ranges(args.controller, gains, args.gain)
     if args.only:
         keep = args.only.split(",")
@@ -197,17 +252,26 @@ def run(args) -> int:
                 names += [n for n in matrix.extended_matrix(pool)[0] if all(p in n for p in parts)]
         if not names:
             raise ConfigError("--filter", args.filter, "no scenario matches")
-        base = {k: float(getattr(gains, k)) for k in ranges}
-        best, best_cost, results, used = search(pool, names, args.controller, base, fixed, ranges, args.budget,
-                                                args.step, args.min_step, log=lambda text: print(text, flush=True))
+        log = lambda text: print(text, flush=True)   # noqa: E731
+        if points is not None:
+            best, best_cost, results, used = grid_search(pool, names, args.controller, fixed, points, log, args.objective)
+        else:
+            base = {k: float(getattr(gains, k)) for k in ranges}
+            best, best_cost, results, used = search(pool, names, args.controller, base, fixed, ranges, args.budget,
+                                                    args.step, args.min_step, log, args.objective)
         where = pool.where
     tuned = with_overrides(controllers, args.controller, {**fixed, **{k: repr(v) for k, v in best.items()}})
     section = dataclasses.asdict(getattr(tuned, args.controller))
     section = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
     misses = [r for r in results if matrix.per_case_misses(r.scenario, r)]
-    print(f"# gain_search.py --controller {args.controller}: cost {best_cost:.3f} over {len(names)} cases "
+    measure = "worst RMS (mm)" if args.objective == "rms" else "cost"
+    print(f"# gain_search.py --controller {args.controller}: {measure} {best_cost:.3f} over {len(names)} cases "
           f"({len(misses)} miss a target), {used} gain sets in {time.perf_counter() - started:.0f} s on {where}")
-    print(f"# searched: {', '.join(f'{k} in [{lo:g}, {hi:g}]' for k, (lo, hi) in ranges.items())}")
+    if points is not None:
+        axes = ("{}={}".format(k, ",".join(f"{v:g}" for v in values)) for k, values in _axes(points).items())
+        print(f"# grid: {' '.join(axes)}")
+    else:
+        print(f"# searched: {', '.join(f'{k} in [{lo:g}, {hi:g}]' for k, (lo, hi) in ranges.items())}")
     print(yaml.safe_dump({args.controller: section}, sort_keys=False, allow_unicode=True), end="")
     return 0
 

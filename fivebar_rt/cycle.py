@@ -19,7 +19,7 @@ from .control.base import ControlOutput, JointReference, JointState
 from .control.estimator import VelocityObserver
 from .model import FiveBar
 from .model.kinematics import AssemblyTracker
-from .trajectory import JointTrajectory
+from .trajectory import JointTrajectory, SampledTrajectory
 
 SATURATED_2, SATURATED_5 = 1, 2
 
@@ -60,6 +60,8 @@ class ControlStep:
     def trajectory(self, trajectory: JointTrajectory) -> None:
         """The daemon switches from the approach to the path by assigning it (filters keep their state)."""
         self._trajectory, self._reference = trajectory, trajectory.reference
+        # the tabulated kind, the loop's, is read by a C call when compiled (`_reference_at`)
+        self._table = trajectory if type(trajectory) is SampledTrajectory else None
 
     def reset(self, trajectory: JointTrajectory | None = None) -> None:
         """Start over (a new run, or a new trajectory segment) with fresh filters."""
@@ -73,7 +75,7 @@ class ControlStep:
 
     def compute(self, t: float, th2: float, th5: float) -> ControlOutput:
         """Torques for measured motor angles at time t (s since the trajectory started)."""
-        ref = self._reference(t, self.ref)
+        ref = self._reference_at(t, self.ref)
         # x·0 is 0 for every finite x and NaN for NaN and ±inf: one product tests every input. A NaN
         # would pass the filters and the law unnoticed (every comparison with it is False) and stay
         # in their state, so neither sees it.
@@ -82,7 +84,7 @@ class ControlStep:
             return self._not_finite(math.nan, math.nan)
         if self._preview is not None:   # the plan ahead is read too: a NaN there stops this cycle
             dt = self.dt
-            one, two = self._reference(t + dt, self.next_ref), self._reference(t + 2.0 * dt, self.after_ref)
+            one, two = self._reference_at(t + dt, self.next_ref), self._reference_at(t + 2.0 * dt, self.after_ref)
             if (one.th2 + one.th5 + one.w2 + one.w5 + one.a2 + one.a5 + one.x + one.y + one.payload2 + one.payload5
                     + two.th2 + two.th5 + two.w2 + two.w5 + two.a2 + two.a5 + two.x + two.y + two.payload2
                     + two.payload5) * 0.0 != 0.0:
@@ -117,6 +119,10 @@ class ControlStep:
         self.finite = True
         self._applied(tau2, tau5)
         return out
+
+    def _reference_at(self, t: float, out: JointReference) -> JointReference:
+        table = self._table
+        return table.reference(t, out) if table is not None else self._reference(t, out)
 
     def _not_finite(self, tau2: float, tau5: float, reference: JointReference | None = None):
         """No clamp turns a NaN or ±inf into a torque: `out` carries the law's values as they are

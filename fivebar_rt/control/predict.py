@@ -6,6 +6,8 @@ is the state the new torque starts from: the laws control it instead of the meas
 """
 from __future__ import annotations
 
+import math
+
 from ..model.dynamics import accelerations
 
 
@@ -39,15 +41,15 @@ class HoldAcceleration:
         self.reset()
 
     def reset(self) -> None:
-        self.last2: float | None = None
-        self.last5: float | None = None
+        self.last2 = self.last5 = math.nan   # NaN: no sample yet (a float, so a C double when compiled)
 
     def at(self, a2: float, a5: float) -> tuple[float, float]:
         last2, last5 = self.last2, self.last5
         self.last2, self.last5 = a2, a5
-        if last2 is None or last5 is None:
+        if last2 != last2 or last5 != last5:
             return a2, a5
-        return a2 + HOLD_MIDPOINT * (a2 - last2), a5 + HOLD_MIDPOINT * (a5 - last5)
+        k = HOLD_MIDPOINT
+        return a2 + k * (a2 - last2), a5 + k * (a5 - last5)
 
 
 class HoldModel:
@@ -60,15 +62,16 @@ class HoldModel:
         self.reset()
 
     def reset(self) -> None:
-        self.last: tuple[float, float, float, float, float] | None = None
+        self.primed = False   # a sample is kept (five doubles, not a tuple: no allocation a cycle)
+        self.l11 = self.l12 = self.l22 = self.lh2 = self.lh5 = 0.0
 
     def at(self, m11: float, m12: float, m22: float, h2: float, h5: float, valid: bool):
         """(m11, m12, m22, h2, h5) at the torque's midpoint, or as sampled when not `valid` (an approach:
         there the change is the clipped torque's own effect, and feeding it forward destabilised 8 ms)."""
-        last, self.last = self.last, (m11, m12, m22, h2, h5)
-        if last is None or not valid:
+        primed, l11, l12, l22, lh2, lh5 = self.primed, self.l11, self.l12, self.l22, self.lh2, self.lh5
+        self.primed, self.l11, self.l12, self.l22, self.lh2, self.lh5 = True, m11, m12, m22, h2, h5
+        if not primed or not valid:
             return m11, m12, m22, h2, h5
         k = HOLD_MIDPOINT
-        l11, l12, l22, lh2, lh5 = last
         return (m11 + k * (m11 - l11), m12 + k * (m12 - l12), m22 + k * (m22 - l22),
                 h2 + k * (h2 - lh2), h5 + k * (h5 - lh5))

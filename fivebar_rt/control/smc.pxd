@@ -23,11 +23,11 @@ cdef class _SlidingBase:
     cdef public bint payload_on_path, adaptive, start_wait, predict, hold_friction, reference_preview, planned_model
     cdef public bint observer_hold_mean, near_path
     cdef public int fit_holdoff, stall_cycles, holdoff, clipped, lowest_at
-    cdef public object prev_s2, prev_s5, prev_w2, prev_w5
+    cdef public double prev_s2, prev_s5, prev_w2, prev_w5
     cdef public double sdot2, sdot5, disturbance2, disturbance5, payload, coulomb2, coulomb5, commanded2, commanded5
     cdef public double acting2, acting5, lowest_error, flight2, flight5, extra2, extra5, m11, m12, m22
     cdef public double switch2, switch5, residual_sdot2, residual_sdot5, switch_lp2, switch_lp5
-    @cython.locals(d2=double, d5=double)
+    @cython.locals(d2=double, d5=double, tol=double)
     cpdef torque_applied(self, double tau2, double tau5)
     @cython.locals(lam=double, speed=double, w2=double, w5=double, mw2=double, mw5=double, th2=double, th5=double,
                    rth2=double, rth5=double, rw2=double, rw5=double, ed2=double, ed5=double, e2=double, e5=double,
@@ -37,7 +37,7 @@ cdef class _SlidingBase:
                    inv=double, a2=double, a5=double, v2=double, v5=double, start2=double, start5=double,
                    end2=double, end5=double, p2=double, p5=double, band=double, y2=double, y5=double, m=double,
                    step=double, c2=double, c5=double, fv2=double, fv5=double, fc2=double, fc5=double, eps=double,
-                   acc2=double, acc5=double, plan_w2=double, plan_w5=double, m11=double, m12=double, m22=double,
+                   acc2=double, acc5=double, prev2=double, smooth=double, plan_w2=double, plan_w5=double, m11=double, m12=double, m22=double,
                    h2=double, h5=double,
                    one=JointReference, two=JointReference, near=bint, adapt=bint, learn=bint, valid=bint)
     cpdef _surface(self, JointState state, JointReference ref, ControlOutput out)

@@ -230,9 +230,9 @@ class _SlidingBase:
         self.reset()
 
     def reset(self) -> None:
-        self.prev_s2 = self.prev_s5 = None
+        self.prev_s2 = self.prev_s5 = math.nan   # NaN: no sample yet (floats: C doubles when compiled)
         self.sdot2 = self.sdot5 = 0.0
-        self.prev_w2 = self.prev_w5 = None
+        self.prev_w2 = self.prev_w5 = math.nan
         self.disturbance2 = self.disturbance5 = 0.0
         self.payload = self.coulomb2 = self.coulomb5 = 0.0
         self.commanded2 = self.commanded5 = 0.0
@@ -265,7 +265,8 @@ class _SlidingBase:
         d2, d5 = tau2 - self.commanded2, tau5 - self.commanded5
         self.switch2 += d2   # the switching torque that acts is what the limit left of it
         self.switch5 += d5
-        if d2 > CLIP_TOL_NM or d2 < -CLIP_TOL_NM or d5 > CLIP_TOL_NM or d5 < -CLIP_TOL_NM:   # abs() is a call
+        tol = CLIP_TOL_NM   # (a local: compiled, the comparisons are of doubles)
+        if d2 > tol or d2 < -tol or d5 > tol or d5 < -tol:   # abs() is a call
             self.clipped = 2
         elif self.clipped:
             self.clipped -= 1
@@ -365,7 +366,7 @@ class _SlidingBase:
             lam2 = lam5 = lam
         prev2 = self.prev_s2
         residual = self.residual_alpha
-        if prev2 is not None:
+        if prev2 == prev2:   # not NaN: a sample before this one
             alpha, dt = self.sdot_alpha, self.dt
             ds2, ds5 = (s2 - prev2) / dt, (s5 - self.prev_s5) / dt
             self.sdot2 += alpha * (ds2 - self.sdot2)
@@ -431,8 +432,8 @@ class _SlidingBase:
                 # the approach is not the reference's). The estimate, the smallest term, learns only
                 # on the path: the approach's accelerations leave residuals in s it would take for friction.
                 if self.hold_friction:
-                    r2 = _mean_tanh(start2, end2, FRICTION_SMOOTHING_RADPS)
-                    r5 = _mean_tanh(start5, end5, FRICTION_SMOOTHING_RADPS)
+                    smooth = FRICTION_SMOOTHING_RADPS
+                    r2, r5 = _mean_tanh(start2, end2, smooth), _mean_tanh(start5, end5, smooth)
                 else:
                     r2, r5 = libm.tanh(w2 / FRICTION_SMOOTHING_RADPS), libm.tanh(w5 / FRICTION_SMOOTHING_RADPS)
                 c2, c5 = self.coulomb2, self.coulomb5
@@ -455,7 +456,7 @@ class _SlidingBase:
                 p2 += fv2 * w2 + fc2 * libm.tanh(w2 / eps)
                 p5 += fv5 * w5 + fc5 * libm.tanh(w5 / eps)
         if self.dob_alpha:
-            if self.prev_w2 is not None:
+            if self.prev_w2 == self.prev_w2:   # not NaN: a sample before this one
                 # What neither the model nor the estimates explain.
                 dt, a = self.dt, self.applied
                 acc2, acc5 = (mw2 - self.prev_w2) / dt, (mw5 - self.prev_w5) / dt

@@ -119,7 +119,8 @@ def link_state(g: Geometry, th2, th5, assembly, near=None) -> LinkState:
     if near is not None:
         # The two modes' points mirror each other across the line A -> B, so the
         # nearer one is on near's side of it (a tie keeps the given mode).
-        if (dx * (near[1] - ay) - dy * (near[0] - ax)) * assembly < 0.0:
+        nx, ny = near
+        if (dx * (ny - ay) - dy * (nx - ax)) * assembly < 0.0:
             assembly = -assembly
     # P: the circle of radius l3 about A meets that of radius l4 about B.
     d2 = dx * dx + dy * dy

@@ -62,10 +62,10 @@ def cost(results: list[matrix.CaseResult], objective: str = "targets") -> tuple[
     target)."""
     misses = sum(bool(matrix.per_case_misses(r.scenario, r)) for r in results)
     rms = max(min(r.metrics.converged_rms_mm, DIVERGED_RMS_MM) if r.metrics else DIVERGED_RMS_MM for r in results)
-    reach = max(min(r.metrics.time_to_1mm_s, DIVERGED_S) if r.metrics else DIVERGED_S for r in results)
-    # over the runs that converge (one that never does is counted by the first two terms already)
     if objective == "rms":
         return rms, misses
+    reach = max(min(r.metrics.time_to_1mm_s, DIVERGED_S) if r.metrics else DIVERGED_S for r in results)
+    # over the runs that converge (one that never does is counted by the first two terms already)
     clipped = max((r.clipped_after_pct for r in results if r.clipped_after_pct is not None), default=0.0)
     return misses + rms / matrix.RMS_MM + reach / matrix.REACH_S + clipped / matrix.CLIPPED_PCT, misses
 

@@ -37,8 +37,8 @@ cdef class _SlidingBase:
                    inv=double, a2=double, a5=double, v2=double, v5=double, start2=double, start5=double,
                    end2=double, end5=double, p2=double, p5=double, band=double, y2=double, y5=double, m=double,
                    step=double, c2=double, c5=double, fv2=double, fv5=double, fc2=double, fc5=double, eps=double,
-                   acc2=double, acc5=double, prev2=double, smooth=double, plan_w2=double, plan_w5=double, m11=double, m12=double, m22=double,
-                   h2=double, h5=double,
+                   acc2=double, acc5=double, prev2=double, smooth=double, plan_w2=double, plan_w5=double,
+                   m11=double, m12=double, m22=double, h2=double, h5=double,
                    one=JointReference, two=JointReference, near=bint, adapt=bint, learn=bint, valid=bint)
     cpdef _surface(self, JointState state, JointReference ref, ControlOutput out)
     @cython.locals(m11=double, m12=double, m22=double, det=double, half_b=double, disc=double, low=double)

@@ -108,10 +108,14 @@ def _grid(texts: list[str], controllers, controller: str, fixed: dict[str, str])
         key, _, values = text.partition("=")
         if key not in fields:
             raise ConfigError("--grid", key, f"unknown gain of {controller} (expected one of: {', '.join(sorted(fields))})")
+        if key in axes:
+            raise ConfigError("--grid", key, "given twice: name each gain once, with all its values")
         try:
             axes[key] = [_round(float(v)) for v in values.split(",")]
         except ValueError:
             raise ConfigError("--grid", key, f"expected KEY=V1,V2,... with numbers, got {values!r}") from None
+        if len(set(axes[key])) < len(axes[key]):
+            raise ConfigError("--grid", key, f"a value given twice in {values!r}: it would run twice")
         for value in axes[key]:
             with_overrides(controllers, controller, {**fixed, key: repr(value)}, source="--grid")
     return [dict(zip(axes, combo)) for combo in itertools.product(*axes.values())]

@@ -73,3 +73,7 @@ def test_a_grid_value_out_of_range_or_with_the_compass_flags_is_one_line_and_exi
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "gain_search: error: --grid: names the values it evaluates: --only goes with the compass search, not with it"]
+    proc = _search("--controller", "smc", "--case", CASE, "--grid", "k_nm=2", "--grid", "k_nm=3")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "gain_search: error: --grid: k_nm: given twice: name each gain once, with all its values"]

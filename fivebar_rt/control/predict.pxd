@@ -14,7 +14,6 @@ cdef class HoldAcceleration:
     cpdef (double, double) at(self, double a2, double a5)
 
 cdef class HoldModel:
-    cdef public bint primed
     cdef public double l11, l12, l22, lh2, lh5
-    @cython.locals(primed=bint, l11=double, l12=double, l22=double, lh2=double, lh5=double, k=double)
+    @cython.locals(l11=double, l12=double, l22=double, lh2=double, lh5=double, k=double)
     cpdef (double, double, double, double, double) at(self, double m11, double m12, double m22, double h2, double h5, bint valid)

@@ -62,15 +62,15 @@ class HoldModel:
         self.reset()
 
     def reset(self) -> None:
-        self.primed = False   # a sample is kept (five doubles, not a tuple: no allocation a cycle)
-        self.l11 = self.l12 = self.l22 = self.lh2 = self.lh5 = 0.0
+        # the last sample, five doubles (no tuple allocated a cycle); NaN: none yet
+        self.l11 = self.l12 = self.l22 = self.lh2 = self.lh5 = math.nan
 
     def at(self, m11: float, m12: float, m22: float, h2: float, h5: float, valid: bool):
         """(m11, m12, m22, h2, h5) at the torque's midpoint, or as sampled when not `valid` (an approach:
         there the change is the clipped torque's own effect, and feeding it forward destabilised 8 ms)."""
-        primed, l11, l12, l22, lh2, lh5 = self.primed, self.l11, self.l12, self.l22, self.lh2, self.lh5
-        self.primed, self.l11, self.l12, self.l22, self.lh2, self.lh5 = True, m11, m12, m22, h2, h5
-        if not primed or not valid:
+        l11, l12, l22, lh2, lh5 = self.l11, self.l12, self.l22, self.lh2, self.lh5
+        self.l11, self.l12, self.l22, self.lh2, self.lh5 = m11, m12, m22, h2, h5
+        if l11 != l11 or not valid:
             return m11, m12, m22, h2, h5
         k = HOLD_MIDPOINT
         return (m11 + k * (m11 - l11), m12 + k * (m12 - l12), m22 + k * (m22 - l22),

@@ -1,7 +1,7 @@
 """The control path's C extensions: which modules setup.py builds with Cython, and when their Python source runs.
 
 Each module in COMPILED is compiled from its own `.py` with the C types of the `.pxd` beside it (no second
-source of the law: the `.pxd` only declares). Compiled, the FSMC control step takes about a sixth of the
+source of the law: the `.pxd` only declares). Compiled, the FSMC control step takes about an eighth of the
 time of its source (docs/performance.md); results are bit for bit the same (tests/test_native.py).
 
 A build records the digest of the sources it compiled (MANIFEST). The extensions are used only while that
